@@ -1,0 +1,30 @@
+# The two commands of the README: `make demo` and `make test`. Both bootstrap uv (into .tools/)
+# and the project's virtual environment (.venv/) from nothing but python3 and pip.
+UV_VERSION := 0.9.5
+TOOLS := $(CURDIR)/.tools
+UV := $(TOOLS)/bin/uv
+export UV_PYTHON_DOWNLOADS := never
+export UV_PYTHON := $(shell command -v python3)
+
+.PHONY: demo test test-all env clean
+
+$(UV):
+	python3 -m pip install --quiet --disable-pip-version-check --target $(TOOLS) uv==$(UV_VERSION)
+
+.venv/.synced: pyproject.toml | $(UV)
+	PYTHONPATH=$(TOOLS) $(UV) sync --quiet --extra test
+	touch $@
+
+env: .venv/.synced
+
+demo: env
+	.venv/bin/cftrack demo
+
+test: env
+	.venv/bin/python -m pytest -q -n 2 -m "not slow" tests
+
+test-all: env
+	.venv/bin/python -m pytest -q -n 2 tests
+
+clean:
+	rm -rf .venv .tools runs

@@ -1,0 +1,63 @@
+"""Shared test fixtures: the real nuScenes fixture and one small synthetic world per session.
+
+The real fixture (scene-0916, CC BY-NC-SA 4.0, never copied into this repository) is found at
+$CFTRACK_NUSCENES_REAL, defaulting to ../shared/fixtures/nuscenes_real beside the checkout.
+The synthetic world is written once per machine into .pytest_cache (shared between xdist
+workers through a file lock) and reused while the generator's source is unchanged.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+REAL_DEFAULT = ROOT.parent / 'shared' / 'fixtures' / 'nuscenes_real'
+
+# The one synthetic world the tests share: small enough to write in seconds.
+SYNTH_KW = dict(scenes=4, samples_per_scene=6, cameras=('CAM_FRONT',), seed=0)
+
+
+@pytest.fixture(scope='session')
+def real_root() -> pathlib.Path:
+  root = pathlib.Path(os.environ.get('CFTRACK_NUSCENES_REAL', REAL_DEFAULT))
+  if not (root / 'v1.0-mini' / 'sample.json').exists():
+    pytest.fail(f'real nuScenes fixture not found at {root} (set CFTRACK_NUSCENES_REAL)')
+  return root
+
+
+@pytest.fixture(scope='session')
+def real_nusc(real_root):
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  return NuScenes('v1.0-mini', str(real_root), verbose=False)
+
+
+def _synth_digest() -> str:
+  h = hashlib.sha1(repr(sorted(SYNTH_KW.items())).encode())
+  for p in sorted((ROOT / 'cftrack_jax' / 'data').glob('synth*.py')):
+    h.update(p.read_bytes())
+  return h.hexdigest()[:12]
+
+
+@pytest.fixture(scope='session')
+def synth_root() -> pathlib.Path:
+  from cftrack_jax.data import synth  # pylint: disable=g-import-not-at-top
+  cache = ROOT / '.pytest_cache' / 'synth'
+  cache.mkdir(parents=True, exist_ok=True)
+  out = cache / _synth_digest()
+  with open(cache / 'lock', 'w') as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    if not (out / 'DONE').exists():
+      synth.write_dataset(out, **SYNTH_KW)
+      (out / 'DONE').write_text('ok')
+  return out
+
+
+@pytest.fixture(scope='session')
+def synth_nusc(synth_root):
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  return NuScenes('v1.0-mini', str(synth_root), verbose=False)
