@@ -1,0 +1,238 @@
+"""Streaming, resumable conversion of nuScenes into the compact per-sample cache.
+
+Layout (one small file per (sample, camera), never one giant JSON):
+
+  CACHE/meta.json                                the reader options the cache follows
+  CACHE/<scene>/<camera>/<frame:03d>_<token>.npz  one SampleRecord + the original image bytes
+  CACHE/<scene>/<camera>/index.json              the sequence, written after all its samples
+
+Each .npz is written to a temporary name and `os.replace`d into place, so a killed run loses only
+the sample in flight, and a second run skips every finished file. The index of a sequence is the
+pipeline's proof that the sequence is complete.
+
+  cftrack convert --dataroot D --version v1.0-mini --out CACHE --cameras CAM_FRONT \
+      --config configs/synthetic_small.py
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+import pathlib
+import time
+from typing import Sequence
+
+import numpy as np
+
+from cftrack_jax import types
+from cftrack_jax.data import nuscenes_reader
+from cftrack_jax.data.nuscenes_reader import DataError
+
+CACHE_FORMAT = 1
+META = 'meta.json'
+INDEX = 'index.json'
+STALE_TMP_S = 600   # temporary files older than this are left-overs of a killed run
+
+
+def load_config(path: str):
+  """`get_config()` of a config file (configs/X.py), without ml_collections' flag machinery."""
+  spec = importlib.util.spec_from_file_location(pathlib.Path(path).stem, path)
+  if spec is None or not os.path.isfile(path):
+    raise FileNotFoundError(f'config file not found: {path}')
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+# ----------------------------------------------------------------------------- images
+def read_image_bytes(path: str, size: tuple[int, int]) -> np.ndarray:
+  """The encoded image file as uint8 [B], after checking that it is whole and of `size` (W, H)."""
+  import cv2  # pylint: disable=g-import-not-at-top
+  if not os.path.isfile(path):
+    raise DataError(path, 'file', 'missing camera image')
+  data = np.fromfile(path, np.uint8)
+  if data[:2].tobytes() == b'\xff\xd8':
+    if b'\xff\xd9' not in data[-64:].tobytes():
+      raise DataError(path, 'data', f'truncated JPEG ({data.size} bytes, no end-of-image marker)')
+  elif data[:8].tobytes() != b'\x89PNG\r\n\x1a\n':
+    raise DataError(path, 'data', 'not a JPEG or PNG image')
+  small = cv2.imdecode(data, cv2.IMREAD_REDUCED_COLOR_8)
+  if small is None:
+    raise DataError(path, 'data', 'undecodable image')
+  expect = (-(-size[1] // 8), -(-size[0] // 8))
+  if small.shape[:2] != expect:
+    raise DataError(path, 'size', f'image is about {small.shape[1] * 8}x{small.shape[0] * 8}, '
+                    f'sample_data says {size[0]}x{size[1]}')
+  return data
+
+
+_REDUCED = {1: 'IMREAD_COLOR', 2: 'IMREAD_REDUCED_COLOR_2', 4: 'IMREAD_REDUCED_COLOR_4',
+            8: 'IMREAD_REDUCED_COLOR_8'}
+
+
+def decode_image(data: np.ndarray, name: str = '<cache>', reduce: int = 1) -> np.ndarray:
+  """Encoded bytes [B] -> BGR uint8 [ceil(H/reduce), ceil(W/reduce), 3].
+
+  reduce in {1, 2, 4, 8} decodes at a fraction of the size (libjpeg's DCT scaling: cheaper, and
+  an area-like prefilter); pixel i of the reduced image covers full-res [reduce*i, reduce*(i+1)).
+  """
+  import cv2  # pylint: disable=g-import-not-at-top
+  img = cv2.imdecode(data, getattr(cv2, _REDUCED[reduce]))
+  if img is None:
+    raise DataError(name, 'image', 'undecodable image bytes')
+  return img
+
+
+# ----------------------------------------------------------------------------- records on disk
+# One record per box slot: the types.Boxes fields as a structured dtype.
+BOXES_DTYPE = np.dtype([(name, dtype, shape) for name, (shape, dtype, _)
+                        in nuscenes_reader.BOX_LAYOUT.items()])
+
+
+def record_arrays(rec: nuscenes_reader.SampleRecord, image: np.ndarray) -> dict:
+  """The members of a cache file: arrays, the boxes as one structured array, meta as JSON."""
+  boxes = np.zeros(len(rec.boxes.mask), BOXES_DTYPE)
+  for name in nuscenes_reader.BOX_LAYOUT:
+    boxes[name] = getattr(rec.boxes, name)
+  meta = dict(image_size=list(rec.image_size), timestamp=rec.timestamp,
+              sample_token=rec.sample_token, scene_name=rec.scene_name, camera=rec.camera,
+              frame_index=rec.frame_index, stats=rec.stats)
+  return dict(image=image, calib=rec.calib, cam_to_ego=rec.cam_to_ego,
+              ego_to_global=rec.ego_to_global, radar=rec.radar, radar_mask=rec.radar_mask,
+              boxes=boxes, meta=np.array(json.dumps(meta)))
+
+
+def from_arrays(arrays: dict) -> dict:
+  """record_arrays' members -> the record dict the pipeline uses.
+
+  Keys: image [B] uint8 (encoded), calib, cam_to_ego, ego_to_global, radar, radar_mask,
+  boxes (types.Boxes, NumPy), and image_size, timestamp, sample_token, scene_name, camera,
+  frame_index, stats.
+  """
+  out = {k: v for k, v in arrays.items() if k not in ('boxes', 'meta')}
+  boxes = arrays['boxes']
+  out['boxes'] = types.Boxes(**{name: np.array(boxes[name]) for name in boxes.dtype.names})
+  out.update(json.loads(str(arrays['meta'])))
+  return out
+
+
+def save_atomic(path: pathlib.Path, arrays: dict) -> None:
+  tmp = path.with_name(f'{path.name}.tmp{os.getpid()}')
+  with open(tmp, 'wb') as f:
+    np.savez(f, **arrays)
+  os.replace(tmp, path)
+
+
+def write_json_atomic(path: pathlib.Path, obj) -> None:
+  tmp = path.with_name(f'{path.name}.tmp{os.getpid()}')
+  tmp.write_text(json.dumps(obj, indent=1))
+  os.replace(tmp, path)
+
+
+def load_record(path) -> dict:
+  """A cache file -> the record dict (see from_arrays)."""
+  try:
+    with np.load(path) as z:
+      arrays = {k: z[k] for k in z.files}
+  except (OSError, ValueError, EOFError, KeyError) as e:
+    raise DataError(str(path), 'file', f'unreadable cache file ({e})') from None
+  return from_arrays(arrays)
+
+
+def sample_file(seq: nuscenes_reader.SequenceInfo, frame: int) -> str:
+  return f'{frame:03d}_{seq.sample_tokens[frame]}.npz'
+
+
+def read_index(cache: str | os.PathLike) -> list[dict]:
+  """Every complete sequence of a cache: dicts scene_name, camera, frames [{file, ...}], dir."""
+  cache = pathlib.Path(cache)
+  if not (cache / META).exists():
+    raise DataError(str(cache), META, 'not a cftrack cache (run `cftrack convert` first)')
+  out = []
+  for index in sorted(cache.glob(f'*/*/{INDEX}')):
+    seq = json.loads(index.read_text())
+    seq['dir'] = str(index.parent)
+    out.append(seq)
+  return out
+
+
+# ----------------------------------------------------------------------------- conversion
+def _check_meta(out: pathlib.Path, version: str, opts: nuscenes_reader.ReaderOptions) -> None:
+  meta = dict(format=CACHE_FORMAT, version=version, reader=dataclasses.asdict(opts))
+  path = out / META
+  if path.exists():
+    old = json.loads(path.read_text())
+    if old != meta:
+      raise DataError(str(path), 'reader', f'cache written with {old}, asked for {meta}: '
+                      'convert into another folder')
+  else:
+    write_json_atomic(path, meta)
+
+
+def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequence[str],
+            data_cfg, scene_names: Sequence[str] | None = None, progress: bool = True,
+            nusc=None) -> dict:
+  """Converts (or finishes converting) a dataset into the cache at `out`.
+
+  Args:
+    dataroot, version: the nuScenes dataset; out: the cache folder; cameras: channels;
+    data_cfg: cfg.data (radar_sweeps, max_pc_dist, max_pc, pc_z_offset, max_objs);
+    scene_names: restrict to these scenes; nusc: an already loaded NuScenes (optional).
+  Returns:
+    stats: samples_written, samples_skipped, sequences, seconds, samples_per_s and the summed
+    reader counts (nan_radar, truncated_radar, occluded, truncated_boxes, missing_radars).
+  """
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  if nusc is None:
+    if not (pathlib.Path(dataroot) / version).is_dir():
+      raise DataError(str(pathlib.Path(dataroot) / version), 'version', 'no such table folder')
+    nusc = NuScenes(version, str(dataroot), verbose=False)
+  t0 = time.perf_counter()   # the devkit's table loading is not counted
+  opts = nuscenes_reader.ReaderOptions.from_config(data_cfg)
+  reader = nuscenes_reader.Reader(nusc, opts)
+  out = pathlib.Path(out)
+  out.mkdir(parents=True, exist_ok=True)
+  _check_meta(out, version, opts)
+  seqs = reader.sequences(cameras, scene_names)
+  stats = dict(samples_written=0, samples_skipped=0, sequences=len(seqs))
+  bar = tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample', disable=not progress,
+             desc='convert')
+  for seq in seqs:
+    folder = out / seq.scene_name / seq.camera
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob('*.tmp*'):   # a killed run's sample in flight (not a live writer's)
+      if time.time() - stale.stat().st_mtime > STALE_TMP_S:
+        stale.unlink(missing_ok=True)
+    frames = []
+    for i, token in enumerate(seq.sample_tokens):
+      path = folder / sample_file(seq, i)
+      if path.exists():
+        stats['samples_skipped'] += 1
+        timestamp = load_record(path)['timestamp']
+      else:
+        rec = reader.read(token, seq.camera, seq.scene_name, i)
+        image = read_image_bytes(rec.image_path, rec.image_size)
+        save_atomic(path, record_arrays(rec, image))
+        stats['samples_written'] += 1
+        for k, v in rec.stats.items():
+          stats[k] = stats.get(k, 0) + v
+        timestamp = rec.timestamp
+      frames.append(dict(file=path.name, sample_token=token, timestamp=timestamp))
+      bar.update(1)
+    write_json_atomic(folder / INDEX, dict(scene_name=seq.scene_name, camera=seq.camera,
+                                           frames=frames))
+  bar.close()
+  stats['seconds'] = time.perf_counter() - t0
+  stats['samples_per_s'] = stats['samples_written'] / max(stats['seconds'], 1e-9)
+  return stats
+
+
+def run(args) -> int:
+  """`cftrack convert`: args.dataroot, args.version, args.out, args.cameras, args.config."""
+  cfg = load_config(args.config)
+  stats = convert(args.dataroot, args.version, args.out, tuple(args.cameras), cfg.data)
+  print(json.dumps(stats, indent=1))
+  return 0

@@ -1,0 +1,88 @@
+"""The CFTrack network, targets and losses as a `train.trainer.Task`.
+
+One training step is, inside one jit:
+  Batch (host: augmented images, radar pillar map, GT boxes of this and the previous frame)
+    -> targets.make_train_inputs: pre_hm (with CenterTrack's disturbance) and the Targets
+    -> CFTrackNet.apply (GT-driven frustum fusion, BatchNorm in training mode)
+    -> losses.total_loss -> gradients -> optax update.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from cftrack_jax import losses
+from cftrack_jax.data import cache
+from cftrack_jax.data import pipeline
+from cftrack_jax.data import targets as targets_lib
+from cftrack_jax.model import network
+from train import trainer
+
+VAL_BATCHES = 4   # validation batches (deterministic, no augmentation) per evaluation
+
+
+def forward(config, variables, batch, rng, train: bool):
+  """(total loss, terms, new batch_stats) of a batch. batch: types.Batch with leading B."""
+  pre_hm, targets = targets_lib.make_train_inputs(batch, rng, config)
+  f = batch.frame
+  net = network.CFTrackNet(config)
+  kwargs = dict(fusion_boxes=batch.boxes, train=train)
+  args = (f.image, f.pre_image, pre_hm, f.pc_dep, f.calib, f.trans_output)
+  if train:
+    outputs, updates = net.apply(variables, *args, mutable=['batch_stats'], **kwargs)
+    new_stats = updates['batch_stats']
+  else:
+    outputs = net.apply(variables, *args, **kwargs)
+    new_stats = variables.get('batch_stats', {})
+  total, terms = losses.total_loss(outputs, targets, config.loss)
+  return total, terms, new_stats
+
+
+def make_task(config) -> trainer.Task:
+  """The Task that `cftrack train` runs for a CFTrack config."""
+
+  def init(rng, example):
+    variables = network.init_variables(config, rng, batch=1)
+    del example
+    return variables['params'], variables.get('batch_stats', {})
+
+  def loss_fn(params, batch_stats, batch, rng, train=True):
+    total, terms, new_stats = forward(
+        config, {'params': params, 'batch_stats': batch_stats}, batch, rng, train)
+    return total, (terms, new_stats)
+
+  def eval_fn(params, batch_stats, batch):
+    total, terms, _ = forward(config, {'params': params, 'batch_stats': batch_stats}, batch,
+                              jax.random.PRNGKey(0), train=False)
+    return {'loss': total, **{k: jnp.asarray(v) for k, v in terms.items()}}
+
+  def make_train_iter(cfg, shard_index, shard_count, seed):
+    return pipeline.make_train_iterator(cfg, cache.ensure_cache(cfg), seed=seed,
+                                        shard_index=shard_index, shard_count=shard_count)
+
+  def make_val_batches(cfg):
+    it = pipeline.make_train_iterator(cfg, cache.ensure_cache(cfg, progress=False),
+                                      split=cfg.data.val_split, train=False, num_epochs=1,
+                                      shard_index=jax.process_index(),
+                                      shard_count=jax.process_count())
+    batches = []
+    for b in it:
+      batches.append(b)
+      if len(batches) == VAL_BATCHES:
+        break
+    return batches
+
+  steps_per_epoch = None
+  if not config.total_steps:  # an epoch-based schedule (the paper's 60 epochs)
+    seqs = pipeline.cached_sequences(cache.ensure_cache(config), config.data.train_split,
+                                     config.data.cameras, config.data)
+    steps_per_epoch = sum(len(s['frames']) for s in seqs) // config.batch_size
+  return trainer.Task(init=init, loss_fn=loss_fn, eval_fn=eval_fn,
+                      make_train_iter=make_train_iter, make_val_batches=make_val_batches,
+                      steps_per_epoch=steps_per_epoch)
+
+
+def main(argv) -> int:
+  """`cftrack train` (argv after the subcommand)."""
+  return trainer.main(argv, make_task)
