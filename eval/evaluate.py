@@ -1,0 +1,354 @@
+"""`cftrack eval`: the nuScenes devkit's TrackingEval and DetectionEval, in-process.
+
+A results folder R holds `tracking_results.json` and/or `detection_results.json` in the nuScenes
+submission format (written by `cftrack track`). Evaluation
+
+1. checks each file against the split (`eval.validate`), so that an incomplete or malformed
+   file is refused with a message naming the samples, boxes and fields at fault instead of a
+   bare devkit assert;
+2. runs the devkit's own evaluators, TrackingEval (config tracking_nips_2019) and DetectionEval
+   (detection_cvpr_2019), on one NuScenes instance;
+3. writes R/metrics.json (the layout of DESIGN.md; NaN, e.g. the AMOTA of a class without
+   ground truth, is written as null), R/summary.md (`eval.summary`), the devkit's plots in
+   R/plots/{tracking,detection}/ and the devkit's own metrics_summary.json and
+   metrics_details.json in R/devkit/{tracking,detection}/.
+
+Tracking is the slow part: TrackingEval.evaluate accumulates the seven classes one after the
+other, each sweeping 40 score thresholds through motmetrics. `evaluate_tracking` runs the same
+per-class `TrackingEvaluation.accumulate` in a process pool instead (each worker receives only
+its class's boxes) and then aggregates the per-class metric data exactly as the devkit's
+evaluate() does (`aggregate_tracking`), so the numbers equal the sequential devkit run's;
+`processes=1` is the devkit's sequential path itself.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import math
+import multiprocessing
+import os
+import pathlib
+import sys
+import time
+from concurrent import futures
+from collections.abc import Iterator, Mapping
+from typing import Any
+from unittest import mock
+
+import numpy as np
+from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.detection.data_classes import DetectionMetricDataList, DetectionMetrics
+from nuscenes.eval.detection.evaluate import DetectionEval
+from nuscenes.eval.tracking import evaluate as tracking_evaluate
+from nuscenes.eval.tracking.algo import TrackingEvaluation
+from nuscenes.eval.tracking.constants import AVG_METRIC_MAP, MOT_METRIC_MAP
+from nuscenes.eval.tracking.data_classes import (
+    TrackingConfig, TrackingMetricData, TrackingMetricDataList, TrackingMetrics)
+from nuscenes.eval.tracking.evaluate import TrackingEval
+from nuscenes.nuscenes import NuScenes
+
+from eval import summary as summary_lib
+from eval import validate
+from eval.validate import ResultsError
+
+TRACKING_CONFIG = 'tracking_nips_2019'
+DETECTION_CONFIG = 'detection_cvpr_2019'
+RESULT_FILES = {'tracking': 'tracking_results.json', 'detection': 'detection_results.json'}
+TRACKING_KEYS = ('amota', 'amotp', 'mota', 'motp', 'motar', 'recall', 'ids', 'frag')
+TP_KEYS = {'mate': 'trans_err', 'mase': 'scale_err', 'maoe': 'orient_err', 'mave': 'vel_err',
+           'maae': 'attr_err'}
+
+__all__ = ['ResultsError', 'aggregate_tracking', 'evaluate', 'evaluate_detection',
+           'evaluate_tracking', 'run']
+
+
+# ----------------------------------------------------------------------------- entry points
+def run(args) -> int:
+  """`cftrack eval --results R --dataroot D --version V --split S`: evaluate, print the tables.
+
+  Optional attributes of `args`: `out` (default R) and `processes` (see `evaluate`).
+  Returns 0, or 2 after printing why the results were refused.
+  """
+  out = getattr(args, 'out', None) or args.results
+  try:
+    evaluate(args.results, args.dataroot, args.version, args.split, out_dir=out,
+             processes=getattr(args, 'processes', None))
+  except ResultsError as e:
+    print(f'cftrack eval: refused: {e}', file=sys.stderr)
+    return 2
+  print((pathlib.Path(out) / 'summary.md').read_text())
+  print(f'cftrack eval: wrote {out}/metrics.json, summary.md, plots/ and devkit/')
+  return 0
+
+
+def evaluate(results_dir: str | os.PathLike, dataroot: str | os.PathLike, version: str,
+             split: str, out_dir: str | os.PathLike | None = None, processes: int | None = None,
+             *, nusc: NuScenes | None = None, render: bool = True,
+             verbose: bool = False) -> dict[str, Any]:
+  """Evaluates the results files in `results_dir` on `split`; returns metrics.json's content.
+
+  Args:
+    results_dir: folder with tracking_results.json and/or detection_results.json.
+    dataroot, version: the nuScenes release (e.g. 'v1.0-mini') the results belong to.
+    split: the devkit's eval_set: 'mini_val', 'mini_train', 'val', ... or a custom split of
+      DATAROOT/VERSION/splits.json.
+    out_dir: where metrics.json, summary.md, plots/ and devkit/ go (default results_dir).
+    processes: worker processes for the seven tracking classes; None = one per class up to
+      the CPU count; 1 = the devkit's sequential TrackingEval.evaluate.
+    nusc: an already loaded NuScenes of (dataroot, version), to save loading it again.
+    render: write the devkit's plots (PDF) under out_dir/plots/.
+    verbose: let the devkit print its progress and tables.
+  Returns:
+    {'tracking': {...}, 'detection': {...}}, a section per results file present.
+  Raises:
+    ResultsError: no results file, an unknown split, or a file that is incomplete or malformed
+      (before any devkit code runs).
+  """
+  results_dir = pathlib.Path(results_dir)
+  out_dir = pathlib.Path(out_dir) if out_dir is not None else results_dir
+  paths = {kind: results_dir / name for kind, name in RESULT_FILES.items()
+           if (results_dir / name).is_file()}
+  if not paths:
+    raise ResultsError(f'{results_dir}: holds neither {" nor ".join(RESULT_FILES.values())}')
+  if nusc is None:
+    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+  elif (nusc.version, os.path.abspath(nusc.dataroot)) != (version, os.path.abspath(dataroot)):
+    raise ValueError(f'the NuScenes given is {nusc.version} at {nusc.dataroot}, not {version} '
+                     f'at {dataroot}')
+
+  tokens = validate.split_sample_tokens(nusc, split)
+  configs = {'tracking': config_factory(TRACKING_CONFIG),
+             'detection': config_factory(DETECTION_CONFIG)}
+  for kind, path in paths.items():
+    cfg = configs[kind]
+    names = cfg.tracking_names if kind == 'tracking' else cfg.class_names
+    validate.validate_file(path, kind, tokens, names, cfg.max_boxes_per_sample)
+
+  metrics = {}
+  if 'tracking' in paths:
+    tm, _ = evaluate_tracking(paths['tracking'], nusc, split, out_dir, processes=processes,
+                              render=render, verbose=verbose, config=configs['tracking'])
+    metrics['tracking'] = tracking_section(tm)
+  if 'detection' in paths:
+    dm, _ = evaluate_detection(paths['detection'], nusc, split, out_dir, render=render,
+                               verbose=verbose, config=configs['detection'])
+    metrics['detection'] = detection_section(dm)
+
+  out_dir.mkdir(parents=True, exist_ok=True)
+  _write_json(out_dir / 'metrics.json', metrics)
+  text = summary_lib.summary(metrics, f'nuScenes {version} {split}: {results_dir}')
+  (out_dir / 'summary.md').write_text(text)
+  return metrics
+
+
+# ----------------------------------------------------------------------------- tracking
+def evaluate_tracking(result_path: str | os.PathLike, nusc: NuScenes, split: str,
+                      out_dir: str | os.PathLike, processes: int | None = None,
+                      render: bool = True, verbose: bool = False,
+                      config: TrackingConfig | None = None,
+                      start_method: str | None = None,
+                      ) -> tuple[TrackingMetrics, TrackingMetricDataList]:
+  """The devkit's TrackingEval on `result_path`, its classes accumulated in `processes`.
+
+  Writes out_dir/devkit/tracking/metrics_{summary,details}.json and, with `render`, the
+  devkit's curves into out_dir/plots/tracking/. `start_method` overrides the pool's
+  multiprocessing start method (default: `pool_start_method()`).
+  Returns the devkit's (TrackingMetrics, TrackingMetricDataList).
+  """
+  cfg = config or config_factory(TRACKING_CONFIG)
+  devkit_dir, plot_dir = _output_dirs(out_dir, 'tracking')
+  with _hand_over(nusc):
+    ev = TrackingEval(cfg, str(result_path), split, str(devkit_dir), nusc.version,
+                      nusc.dataroot, verbose=verbose)
+  if processes is None:
+    processes = min(len(cfg.class_names), os.cpu_count() or 1)
+  if processes <= 1:
+    metrics, md_list = ev.evaluate()
+  else:
+    start = time.time()
+    md_list = accumulate_tracking(cfg, ev.tracks_gt, ev.tracks_pred, processes, start_method)
+    metrics = aggregate_tracking(cfg, md_list)
+    metrics.add_runtime(time.time() - start)
+  _write_devkit_outputs(devkit_dir, metrics.serialize(), ev.meta, md_list)
+  if render:
+    ev.plot_dir = str(plot_dir)
+    ev.render(md_list)
+  return metrics, md_list
+
+
+def accumulate_tracking(cfg: TrackingConfig, tracks_gt, tracks_pred, processes: int,
+                        start_method: str | None = None) -> TrackingMetricDataList:
+  """TrackingEvaluation.accumulate of every class of `cfg`, one pool task per class.
+
+  The classes with the most boxes (car, pedestrian) are submitted first, so that the small
+  ones fill the gaps.
+
+  Args:
+    tracks_gt, tracks_pred: TrackingEval's {scene_token: {timestamp: [TrackingBox]}}.
+  """
+  tasks = {name: (_of_class(tracks_gt, name), _of_class(tracks_pred, name))
+           for name in cfg.class_names}
+  order = sorted(tasks, key=lambda name: -sum(map(_count, tasks[name])))
+  method = start_method or pool_start_method()
+  context = multiprocessing.get_context(method)
+  if method == 'forkserver':  # the server imports the devkit once, each worker forks from it
+    context.set_forkserver_preload([__name__])
+  with futures.ProcessPoolExecutor(min(processes, len(tasks)), mp_context=context) as pool:
+    jobs = {name: pool.submit(_accumulate_class, cfg.serialize(), name, *tasks[name])
+            for name in order}
+    md_list = TrackingMetricDataList()
+    for name in cfg.class_names:
+      md_list.set(name, jobs[name].result())
+  return md_list
+
+
+def aggregate_tracking(cfg: TrackingConfig, md_list: TrackingMetricDataList) -> TrackingMetrics:
+  """Per-class metric data -> TrackingMetrics, step 2 of the devkit's TrackingEval.evaluate.
+
+  The traditional metrics (MOTA, IDS, ...) are those of the threshold with the best MOTA (the
+  first, i.e. highest recall, among equals); AMOTA / AMOTP average MOTAR / MOTP over the recall
+  thresholds, unachieved ones counted as the config's worst value; NaN for a class without GT.
+  """
+  metrics = TrackingMetrics(cfg)
+  for name in cfg.class_names:
+    md = md_list[name]
+    if not np.all(np.isnan(md.mota)):
+      best = np.nanargmax(md.mota)
+      for metric in MOT_METRIC_MAP.values():
+        if metric:
+          metrics.add_label_metric(metric, name, md.get_metric(metric)[best])
+    for metric, per_threshold in AVG_METRIC_MAP.items():
+      values = np.array(md.get_metric(per_threshold))
+      if np.all(np.isnan(values)):
+        value = np.nan
+      else:
+        values[np.isnan(values)] = cfg.metric_worst[metric]
+        value = float(np.nanmean(values))
+      metrics.add_label_metric(metric, name, value)
+  return metrics
+
+
+def pool_start_method() -> str:
+  """'fork' while JAX is not imported, else 'forkserver' (or 'spawn' where there is none).
+
+  Forking copies a process's memory but not its threads: once JAX has started XLA's thread
+  pools, a forked child can deadlock on a lock that one of those threads held. The others
+  start a fresh interpreter that imports only what the task needs (the devkit), at a cost of
+  about a second per worker, and need the caller's main module to be importable (the
+  `if __name__ == '__main__':` idiom in scripts).
+  """
+  methods = multiprocessing.get_all_start_methods()
+  if 'fork' in methods and 'jax' not in sys.modules:
+    return 'fork'
+  return 'forkserver' if 'forkserver' in methods else 'spawn'
+
+
+def _accumulate_class(cfg_dict: dict, name: str, tracks_gt, tracks_pred) -> TrackingMetricData:
+  """One pool task: the devkit's TrackingEvaluation of one class (as TrackingEval builds it)."""
+  cfg = TrackingConfig.deserialize(cfg_dict)  # also sets TrackingMetricData.nelem in a new process
+  return TrackingEvaluation(tracks_gt, tracks_pred, name, cfg.dist_fcn_callable, cfg.dist_th_tp,
+                            cfg.min_recall, num_thresholds=TrackingMetricData.nelem,
+                            metric_worst=cfg.metric_worst, verbose=False).accumulate()
+
+
+def _of_class(tracks, name: str) -> dict:
+  """The tracks of one class, every scene and timestamp kept (TrackingEvaluation iterates them).
+
+  TrackingEvaluation looks only at the boxes of its class and skips frames without any, so
+  this gives the same result with 1/7 of the data to send, as plain (picklable) dicts.
+  """
+  return {scene: collections.defaultdict(
+      list, {t: [b for b in boxes if b.tracking_name == name] for t, boxes in frames.items()})
+          for scene, frames in tracks.items()}
+
+
+def _count(tracks) -> int:
+  return sum(len(boxes) for frames in tracks.values() for boxes in frames.values())
+
+
+@contextlib.contextmanager
+def _hand_over(nusc: NuScenes) -> Iterator[None]:
+  """Makes TrackingEval use `nusc` instead of loading the tables once more.
+
+  DetectionEval takes a NuScenes; TrackingEval builds its own from (version, dataroot), which
+  on v1.0-trainval costs tens of seconds and gigabytes. The stand-in checks it is asked for the
+  same release.
+  """
+  def loaded(version: str, dataroot: str, verbose: bool = False) -> NuScenes:
+    del verbose
+    if version != nusc.version or os.path.abspath(dataroot) != os.path.abspath(nusc.dataroot):
+      raise ValueError(f'TrackingEval asked for {version} at {dataroot}, not the loaded '
+                       f'{nusc.version} at {nusc.dataroot}')
+    return nusc
+
+  with mock.patch.object(tracking_evaluate, 'NuScenes', loaded):
+    yield
+
+
+# ----------------------------------------------------------------------------- detection
+def evaluate_detection(result_path: str | os.PathLike, nusc: NuScenes, split: str,
+                       out_dir: str | os.PathLike, render: bool = True, verbose: bool = False,
+                       config=None) -> tuple[DetectionMetrics, DetectionMetricDataList]:
+  """The devkit's DetectionEval on `result_path`: metrics, metric data, devkit files, plots."""
+  cfg = config or config_factory(DETECTION_CONFIG)
+  devkit_dir, plot_dir = _output_dirs(out_dir, 'detection')
+  ev = DetectionEval(nusc, cfg, str(result_path), split, str(devkit_dir), verbose=verbose)
+  metrics, md_list = ev.evaluate()
+  _write_devkit_outputs(devkit_dir, metrics.serialize(), ev.meta, md_list)
+  if render:
+    ev.plot_dir = str(plot_dir)
+    ev.render(metrics, md_list)
+  return metrics, md_list
+
+
+# ----------------------------------------------------------------------------- metrics.json
+def tracking_section(metrics: TrackingMetrics) -> dict[str, Any]:
+  """metrics.json's "tracking": the overall metrics of DESIGN.md and the per-class AMOTA."""
+  section = {k: metrics.compute_metric(k) for k in TRACKING_KEYS}
+  for k in ('ids', 'frag'):  # sums of event counts
+    if math.isfinite(section[k]):
+      section[k] = int(section[k])
+  section['per_class_amota'] = dict(metrics.label_metrics['amota'])
+  return _null_nan(section)
+
+
+def detection_section(metrics: DetectionMetrics) -> dict[str, Any]:
+  """metrics.json's "detection": mAP, NDS, the mean TP errors and the per-class AP."""
+  tp = metrics.tp_errors
+  section = {'map': metrics.mean_ap, 'nds': metrics.nd_score}
+  section.update({k: tp[name] for k, name in TP_KEYS.items()})
+  section['per_class_ap'] = dict(metrics.mean_dist_aps)
+  return _null_nan(section)
+
+
+def _null_nan(tree: Any) -> Any:
+  """NaN -> None (JSON null) and NumPy scalars -> Python numbers, recursively."""
+  if isinstance(tree, Mapping):
+    return {k: _null_nan(v) for k, v in tree.items()}
+  if isinstance(tree, (float, np.floating)):
+    return None if math.isnan(tree) else float(tree)
+  return tree
+
+
+def _output_dirs(out_dir, kind: str) -> tuple[pathlib.Path, pathlib.Path]:
+  devkit_dir = pathlib.Path(out_dir) / 'devkit' / kind
+  plot_dir = pathlib.Path(out_dir) / 'plots' / kind
+  plot_dir.mkdir(parents=True, exist_ok=True)
+  return devkit_dir, plot_dir
+
+
+def _write_devkit_outputs(devkit_dir: pathlib.Path, metrics_summary: dict, meta: dict,
+                          md_list) -> None:
+  """The two files the devkit's main() writes, as it writes them."""
+  devkit_dir.mkdir(parents=True, exist_ok=True)
+  _write_json(devkit_dir / 'metrics_summary.json', {**metrics_summary, 'meta': dict(meta)})
+  _write_json(devkit_dir / 'metrics_details.json', md_list.serialize())
+  with contextlib.suppress(OSError):  # the evaluators make devkit_dir/plots; plots go elsewhere
+    (devkit_dir / 'plots').rmdir()
+
+
+def _write_json(path: pathlib.Path, content: Any) -> None:
+  with open(path, 'w') as f:
+    json.dump(content, f, indent=2)
