@@ -21,10 +21,10 @@ demo: env
 	.venv/bin/cftrack demo
 
 test: env
-	.venv/bin/python -m pytest -q -n 2 -m "not slow" tests
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not slow" tests
 
 test-all: env
-	.venv/bin/python -m pytest -q -n 2 tests
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup tests
 
 clean:
 	rm -rf .venv .tools runs

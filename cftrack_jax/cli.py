@@ -14,6 +14,12 @@ import sys
 _COMMANDS = {
     'synth': ('cftrack_jax.data.synth', 'write a synthetic world as a nuScenes dataset'),
     'convert': ('cftrack_jax.data.convert', 'convert nuScenes samples into the compact cache'),
+    'train': ('train.cftrack_task', 'train a config (resumes its workdir)'),
+    'track': ('eval.track', 'track every scene of a split and export nuScenes results'),
+    'eval': ('eval.evaluate', "evaluate results with the devkit's TrackingEval/DetectionEval"),
+    'demo': ('eval.demo', 'synthetic data -> train -> track -> evaluate -> pictures'),
+    'viz': ('cftrack_jax.viz', "draw one scene's tracks: camera + BEV frames and a video"),
+    'bench': ('eval.bench', 'benchmarks against the reference procedures'),
 }
 
 
@@ -40,11 +46,80 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
                  help='config whose data fields (sweeps, max_pc, ...) the cache follows')
 
 
-_ADDERS = {'synth': _add_synth, 'convert': _add_convert}
+def _add_train(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--config', required=True, help='configs/X.py')
+  p.add_argument('--workdir', required=True, help='run folder (resumed if it has checkpoints)')
+  p.add_argument('--coordinator', help='multi-host: coordinator host:port')
+  p.add_argument('--num_processes', type=int, help='multi-host: number of processes')
+  p.add_argument('--process_id', type=int, help='multi-host: this process index')
+  p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.batch_size=16).'
+
+
+def _add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None:
+  p.add_argument('--dataroot', required=True)
+  p.add_argument('--version', default='v1.0-mini')
+  p.add_argument('--split', default=split, help=f'devkit split (default {split})')
+
+
+def _add_track(p: argparse.ArgumentParser) -> None:
+  src = p.add_mutually_exclusive_group(required=True)
+  src.add_argument('--checkpoint', help='a cftrack train workdir (its config and latest weights)')
+  src.add_argument('--detections', help="'gt': track perturbed ground truth instead")
+  p.add_argument('--noise', default='',
+                 help='gt noise: center_px=,depth_m=,velocity_mps=,drop=,fp=,seed= (k=v,...)')
+  _add_data_flags(p)
+  p.add_argument('--out', required=True, help='results folder')
+  p.add_argument('--config', help='config file when tracking ground truth '
+                 '(default configs/synthetic_small.py)')
+  p.add_argument('--scenes-per-batch', type=int, default=4,
+                 help='scenes vmapped per call (default 4)')
+  p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.track.beta=0.1).'
+
+
+def _add_eval(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--results', required=True, help='folder with tracking/detection_results.json')
+  _add_data_flags(p)
+  p.add_argument('--processes', type=int, default=None,
+                 help='parallel per-class tracking evaluation (default: one per class)')
+
+
+def _add_demo(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--workdir', default='runs/demo', help='the run folder (default runs/demo)')
+  p.add_argument('--minutes', type=float, default=8.0,
+                 help='training time budget in minutes (default 8)')
+  p.add_argument('--dataroot', help='use this nuScenes dataroot instead of synthetic data')
+  p.add_argument('--version', default='v1.0-mini')
+
+
+def _add_viz(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--results', required=True, help='results folder or tracking_results.json')
+  p.add_argument('--dataroot', required=True)
+  p.add_argument('--version', default='v1.0-mini')
+  p.add_argument('--scene', required=True, help='scene name, e.g. scene-0916')
+  p.add_argument('--out', required=True)
+  p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',))
+  p.add_argument('--max-frames', type=int, default=None)
+  p.add_argument('--fmt', choices=('mp4', 'gif'), default='mp4')
+  p.add_argument('--no-gt', dest='with_gt', action='store_false',
+                 help='do not draw the ground truth')
+
+
+def _add_bench(p: argparse.ArgumentParser) -> None:
+  p.add_argument('what', choices=('data', 'model', 'track', 'train', 'eval'))
+  p.add_argument('--json', help='write the flat figures to this file')
+  p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
+
+
+_ADDERS = {'synth': _add_synth, 'convert': _add_convert, 'train': _add_train,
+           'track': _add_track, 'eval': _add_eval, 'demo': _add_demo, 'viz': _add_viz,
+           'bench': _add_bench}
+# Subcommands that take free --config.key=value overrides after their flags.
+_OVERRIDES = ('train', 'track')
 
 
 def build_parser() -> argparse.ArgumentParser:
-  parser = argparse.ArgumentParser(prog='cftrack', description=__doc__.splitlines()[0])
+  parser = argparse.ArgumentParser(prog='cftrack', description=__doc__.splitlines()[0],
+                                   allow_abbrev=False)
   sub = parser.add_subparsers(dest='command', required=True)
   for name, (_, help_text) in _COMMANDS.items():
     _ADDERS[name](sub.add_parser(name, help=help_text, description=help_text))
@@ -52,8 +127,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-  args = build_parser().parse_args(argv)
+  argv = sys.argv[1:] if argv is None else list(argv)
+  parser = build_parser()
+  args, rest = parser.parse_known_args(argv)
+  overrides = [a for a in rest if a.startswith('--config.')]
+  unknown = [a for a in rest if not a.startswith('--config.')]
+  if unknown or (overrides and args.command not in _OVERRIDES):
+    parser.error(f'unrecognized arguments: {" ".join(unknown or overrides)}')
+  args.overrides = overrides
   module = importlib.import_module(_COMMANDS[args.command][0])
+  if args.command == 'train':  # the trainer parses its own command line (multi-host flags)
+    return int(module.main(argv[1:]) or 0)
   return int(module.run(args) or 0)
 
 

@@ -110,4 +110,7 @@ def get_config() -> ml_collections.ConfigDict:
   tr.checkpoint_every = 1000
   tr.keep = 3
   tr.nan_policy = 'stop'             # 'stop' or 'skip'
+  tr.eval_every = 5000               # steps between validations (0 = at the end only)
+  tr.best_metric = 'loss'            # validation scalar (lower is better) for W/best
+  tr.async_checkpoint = True
   return c

@@ -35,4 +35,5 @@ def get_config():
   c.track.num_slots = 48
   c.train.log_every = 10
   c.train.checkpoint_every = 100
+  c.train.eval_every = 100
   return c

@@ -139,7 +139,8 @@ def test_boxes_agree_with_devkit_get_sample_data(real_nusc, records):
       else:
         assert r.boxes.velocity_mask[i]
         np.testing.assert_allclose(r.boxes.velocity[i], cam_from_global.rotate(vel), atol=1e-4)
-      alpha = r.boxes.rot_y[i] - np.arctan2((want[0] + want[2]) / 2 - k[0, 2], k[0, 0])
+      # alpha at the amodal centre (where decoding turns it back into rot_y)
+      alpha = r.boxes.rot_y[i] - np.arctan2(c[0] / c[2] - k[0, 2], k[0, 0])
       assert abs(np.sin(alpha - r.boxes.alpha[i])) < 1e-4 and np.cos(alpha - r.boxes.alpha[i]) > 0
       att = [real_nusc.get('attribute', t)['name'] for t in ann['attribute_tokens']]
       assert r.boxes.attribute[i] == (types.ATTRIBUTES.index(att[0]) if att else -1)

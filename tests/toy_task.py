@@ -1,0 +1,168 @@
+"""A tiny complete `Task` for the training-loop tests: a conv net with BatchNorm on random images.
+
+The model is conv -> BatchNorm -> relu -> global mean -> dense (plus a 'extra' dense layer when
+config.toy.extra is set, for init_from); the target is a fixed linear function of the per-channel
+image means, so the loss goes down. Batches are a deterministic function of (seed, shard, index):
+the iterator's whole state is the index of the next batch, exactly the get_state / set_state
+contract of grain's iterators.
+
+Also a config file (get_config: configs/synthetic_small.py plus a `toy` group) and a command line
+entry for subprocess runs:
+  python -m tests.toy_task --config tests/toy_task.py --workdir W [--config.key=value ...]
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+
+import flax.linen as nn
+import grain.python as grain
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from configs import synthetic_small
+from train import trainer
+
+IMAGE = (8, 8, 3)
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = synthetic_small.get_config()
+  c.total_steps = 12
+  c.batch_size = 4
+  c.learning_rate = 1e-2
+  c.train.lr_steps = (0.75,)
+  c.train.log_every = 2
+  c.train.checkpoint_every = 4
+  c.train.eval_every = 6
+  c.train.keep = 2
+  c.toy = t = ml_collections.ConfigDict()
+  t.extra = False        # one more dense layer (a 'bigger' model for init_from)
+  t.nan_step = 0         # > 0: the batch of this step has a NaN target
+  t.bad_step = 0         # > 0: the batch of this step has a wrongly shaped image
+  t.delay = 0.0          # seconds of sleep per batch (so a test can kill the run mid-way)
+  t.val_batches = 2
+  t.grain = False        # read through a grain DataLoader instead of ToyIterator
+  return c
+
+
+class ToyNet(nn.Module):
+  extra: bool = False
+
+  @nn.compact
+  def __call__(self, x, train: bool):
+    x = nn.Conv(8, (3, 3), use_bias=False, name='conv')(x)  # BatchNorm makes a bias moot
+    x = nn.BatchNorm(use_running_average=not train, momentum=0.9, name='bn')(x)
+    x = nn.relu(x).mean(axis=(1, 2))
+    if self.extra:
+      x = nn.relu(nn.Dense(4, name='extra')(x))
+    return nn.Dense(1, name='head')(x)[:, 0]
+
+
+def make_batch(seed: int, shard: int, index: int, size: int) -> dict:
+  rng = np.random.default_rng([seed, shard, index])
+  image = rng.normal(size=(size, *IMAGE)).astype(np.float32)
+  target = (image.mean(axis=(1, 2)) @ np.array([1.0, -2.0, 0.5], np.float32)).astype(np.float32)
+  tokens = np.array([f'toy-{shard}-{index}-{j}' for j in range(size)])
+  return {'image': image, 'target': target, 'sample_tokens': tokens}
+
+
+class ToyIterator:
+  """Endless deterministic batches; state = {'index': next batch index}."""
+
+  def __init__(self, cfg, shard_index: int, shard_count: int, seed: int):
+    self.cfg, self.shard, self.seed = cfg, shard_index, seed
+    self.size = cfg.batch_size // shard_count
+    self.index = 0
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> dict:
+    batch = make_batch(self.seed, self.shard, self.index, self.size)
+    self.index += 1
+    if self.index == self.cfg.toy.nan_step:  # the batch of step nan_step (steps count from 1)
+      batch['target'][0] = np.nan
+    if self.index == self.cfg.toy.bad_step:
+      batch['image'] = batch['image'][:, :4]
+    if self.cfg.toy.delay:
+      time.sleep(self.cfg.toy.delay)
+    return batch
+
+  def get_state(self) -> dict:
+    return {'index': self.index}
+
+  def set_state(self, state: dict) -> None:
+    self.index = int(state['index'])
+
+
+class ToySource:
+  """The same examples as a grain RandomAccessDataSource (record i = example i)."""
+
+  def __init__(self, seed: int, size: int = 64):
+    self.seed, self.size = seed, size
+
+  def __len__(self) -> int:
+    return self.size
+
+  def __repr__(self) -> str:  # grain checks the source of a restored state by its repr
+    return f'ToySource(seed={self.seed}, size={self.size})'
+
+  def __getitem__(self, i: int) -> dict:
+    return {k: v[0] for k, v in make_batch(self.seed, 0, int(i), 1).items()}
+
+
+def make_grain_iter(cfg, shard_index: int, shard_count: int, seed: int):
+  """A grain DataLoader iterator (shuffled, endless, sharded): get_state() returns bytes."""
+  source = ToySource(seed)
+  sampler = grain.IndexSampler(
+      len(source), grain.ShardOptions(shard_index, shard_count, drop_remainder=True),
+      shuffle=True, num_epochs=None, seed=seed)
+  loader = grain.DataLoader(
+      data_source=source, sampler=sampler, worker_count=0,
+      operations=[grain.Batch(cfg.batch_size // shard_count, drop_remainder=True)])
+  return iter(loader)
+
+
+@functools.lru_cache(maxsize=None)
+def model_fns(extra: bool):
+  """(init, loss_fn, eval_fn) of the toy net: one set per model, so that runs in one process
+  share the loop's compilations."""
+  net = ToyNet(extra=extra)
+
+  def init(rng, batch):
+    variables = net.init(rng, batch['image'], train=False)
+    return variables['params'], variables['batch_stats']
+
+  def loss_fn(params, batch_stats, batch, rng, train=True):
+    del rng
+    pred, updates = net.apply({'params': params, 'batch_stats': batch_stats}, batch['image'],
+                              train=train, mutable=['batch_stats'])
+    mse = jnp.mean((pred - batch['target']) ** 2)
+    l2 = 1e-4 * sum(jnp.sum(p ** 2) for p in jax.tree.leaves(params))
+    return mse + l2, ({'mse': mse, 'l2': l2}, updates['batch_stats'])
+
+  def eval_fn(params, batch_stats, batch):
+    pred = net.apply({'params': params, 'batch_stats': batch_stats}, batch['image'], train=False)
+    return {'loss': jnp.mean((pred - batch['target']) ** 2)}
+
+  return init, loss_fn, eval_fn
+
+
+def make_val_batches(cfg) -> list[dict]:
+  return [make_batch(cfg.seed + 1000, 0, i, cfg.batch_size) for i in range(cfg.toy.val_batches)]
+
+
+def make_task(cfg: ml_collections.ConfigDict) -> trainer.Task:
+  init, loss_fn, eval_fn = model_fns(bool(cfg.toy.extra))
+  return trainer.Task(init=init, loss_fn=loss_fn, eval_fn=eval_fn,
+                      make_train_iter=make_grain_iter if cfg.toy.grain else ToyIterator,
+                      make_val_batches=make_val_batches, steps_per_epoch=4)
+
+
+if __name__ == '__main__':
+  sys.exit(trainer.main(sys.argv[1:], make_task))

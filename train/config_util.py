@@ -1,0 +1,205 @@
+"""Experiment configs: load `configs/X.py`, apply `--config.key=value` overrides, save the result.
+
+A config file is a Python module with `get_config() -> ml_collections.ConfigDict`. Overrides
+name a (nested) existing key and are parsed against the type of the value already there, so
+`--config.train.lr_steps=40,55` gives the tuple (40, 55), `--config.model.pre_hm=false` the bool
+False and `--config.learning_rate=1e-4` a float; a key that does not exist, or a value that does
+not parse as the existing type, is a `ConfigError` naming both. The resolved config is written to
+the workdir as `config.json` so every run records exactly what it ran.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import json
+import os
+import pathlib
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import ml_collections
+
+_TRUE = ('true', '1', 'yes', 'on')
+_FALSE = ('false', '0', 'no', 'off')
+
+
+class ConfigError(ValueError):
+  """A config file, key or value that cannot be used (the message names which)."""
+
+
+def load_config(path: str | os.PathLike) -> ml_collections.ConfigDict:
+  """Imports `path` (a .py file) and returns its `get_config()`."""
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise ConfigError(f'config file {str(path)!r} does not exist')
+  name = f'_cftrack_config_{path.stem}'
+  spec = importlib.util.spec_from_file_location(name, path)
+  module = importlib.util.module_from_spec(spec)
+  sys.modules[name] = module  # dataclasses in the file look their module up
+  spec.loader.exec_module(module)
+  if not hasattr(module, 'get_config'):
+    raise ConfigError(f'config file {str(path)!r} defines no get_config()')
+  cfg = module.get_config()
+  if not isinstance(cfg, ml_collections.ConfigDict):
+    raise ConfigError(f'{str(path)!r}: get_config() returned {type(cfg).__name__}, '
+                      'expected ml_collections.ConfigDict')
+  return cfg
+
+
+def _parse_scalar(key: str, text: str, like: Any) -> Any:
+  """Parses `text` as the type of `like` (bool, int, float, str or None)."""
+  try:
+    if isinstance(like, bool):
+      low = text.strip().lower()
+      if low in _TRUE:
+        return True
+      if low in _FALSE:
+        return False
+      raise ValueError('not a bool')
+    if isinstance(like, int):
+      return int(text)
+    if isinstance(like, float):
+      return float(text)
+    if isinstance(like, str):
+      return text
+    # None or another type: a Python literal if it is one, else the string itself.
+    try:
+      return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      return text
+  except ValueError:
+    raise ConfigError(f'--config.{key}={text!r}: expected {type(like).__name__} '
+                      f'(current value {like!r})') from None
+
+
+def _parse_number(key: str, text: str) -> int | float:
+  try:
+    return int(text)
+  except ValueError:
+    try:
+      return float(text)
+    except ValueError:
+      raise ConfigError(f'--config.{key}: element {text!r} is not a number') from None
+
+
+def parse_value(key: str, text: str, like: Any) -> Any:
+  """Parses the override text of `key` against its current value `like`.
+
+  Tuples and lists accept `a,b,c`, `(a, b)` or `[a, b]` (`()` / `''` = empty); elements are
+  parsed as the type of the current first element (as a literal when the tuple is empty);
+  numeric tuples take ints and floats alike (`lr_steps` holds epochs or fractions).
+  """
+  if isinstance(like, (tuple, list)):
+    body = text.strip()
+    if body[:1] in '([' and body[-1:] in ')]':
+      body = body[1:-1]
+    parts = [p.strip() for p in body.split(',') if p.strip()]
+    elem = like[0] if len(like) else None
+    if isinstance(elem, (int, float)) and not isinstance(elem, bool):
+      values = [_parse_number(key, p) for p in parts]
+    else:
+      values = [_parse_scalar(key, p, elem) for p in parts]
+    return type(like)(values)
+  return _parse_scalar(key, text, like)
+
+
+def set_override(cfg: ml_collections.ConfigDict, key: str, text: str) -> None:
+  """Sets `cfg.<key>` (dotted, nested) from the string `text`, in place."""
+  *parents, leaf = key.split('.')
+  node = cfg
+  for i, name in enumerate(parents):
+    if not isinstance(node, ml_collections.ConfigDict) or name not in node:
+      raise ConfigError(f'--config.{key}={text!r}: unknown key '
+                        f'{".".join(parents[:i + 1])!r}')
+    node = node[name]
+  if not isinstance(node, ml_collections.ConfigDict) or leaf not in node:
+    raise ConfigError(f'--config.{key}={text!r}: unknown key {key!r}')
+  like = node[leaf]
+  if isinstance(like, ml_collections.ConfigDict):
+    raise ConfigError(f'--config.{key}={text!r}: {key!r} is a group of keys, not a value')
+  value = parse_value(key, text, like)
+  with node.ignore_type():
+    node[leaf] = value
+
+
+def apply_overrides(cfg: ml_collections.ConfigDict,
+                    overrides: Sequence[str]) -> ml_collections.ConfigDict:
+  """Applies `key=value` strings (a leading `--config.` is optional) to a copy of `cfg`."""
+  cfg = cfg.copy_and_resolve_references()
+  for item in overrides:
+    body = item[len('--config.'):] if item.startswith('--config.') else item
+    if '=' not in body:
+      raise ConfigError(f'override {item!r} is not of the form --config.key=value')
+    key, text = body.split('=', 1)
+    set_override(cfg, key.strip(), text)
+  return cfg
+
+
+@dataclasses.dataclass
+class TrainArgs:
+  """The parsed `cftrack train` command line."""
+  config: ml_collections.ConfigDict
+  config_path: str
+  workdir: str
+  coordinator: str | None = None
+  num_processes: int | None = None
+  process_id: int | None = None
+
+
+def parse_train_argv(argv: Sequence[str]) -> TrainArgs:
+  """Parses `--config X.py [--config.k=v ...] --workdir W [--coordinator H:P ...]`.
+
+  Both `--flag=value` and `--flag value` are accepted; distributed flags are optional
+  (see train/sharding.py for the environment fallbacks).
+  """
+  argv = list(argv)
+  opts: dict[str, str] = {}
+  overrides: list[str] = []
+  known = ('--config', '--workdir', '--coordinator', '--num_processes', '--process_id')
+  i = 0
+  while i < len(argv):
+    arg = argv[i]
+    if arg.startswith('--config.'):
+      if '=' not in arg:
+        if i + 1 >= len(argv):
+          raise ConfigError(f'{arg}: missing value')
+        arg, i = f'{arg}={argv[i + 1]}', i + 1
+      overrides.append(arg)
+    else:
+      name, eq, value = arg.partition('=')
+      if name not in known:
+        raise ConfigError(f'unknown argument {arg!r} (expected one of {", ".join(known)} '
+                          'or --config.key=value)')
+      if not eq:
+        if i + 1 >= len(argv):
+          raise ConfigError(f'{name}: missing value')
+        value, i = argv[i + 1], i + 1
+      opts[name] = value
+    i += 1
+  for required in ('--config', '--workdir'):
+    if required not in opts:
+      raise ConfigError(f'{required} is required')
+  cfg = apply_overrides(load_config(opts['--config']), overrides)
+
+  def _int(name):
+    if name not in opts:
+      return None
+    try:
+      return int(opts[name])
+    except ValueError:
+      raise ConfigError(f'{name}={opts[name]!r} is not an integer') from None
+
+  return TrainArgs(config=cfg, config_path=opts['--config'], workdir=opts['--workdir'],
+                   coordinator=opts.get('--coordinator'),
+                   num_processes=_int('--num_processes'), process_id=_int('--process_id'))
+
+
+def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike) -> pathlib.Path:
+  """Writes the resolved config to `workdir/config.json` and returns the path."""
+  path = pathlib.Path(workdir) / 'config.json'
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True, default=repr) + '\n')
+  return path
