@@ -81,6 +81,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
   _add_data_flags(p)
   p.add_argument('--processes', type=int, default=None,
                  help='parallel per-class tracking evaluation (default: one per class)')
+  p.add_argument('--ablation', choices=('association',),
+                 help='also replay the recorded detections with each association variant')
 
 
 def _add_demo(p: argparse.ArgumentParser) -> None:
@@ -138,7 +140,10 @@ def main(argv: list[str] | None = None) -> int:
   module = importlib.import_module(_COMMANDS[args.command][0])
   if args.command == 'train':  # the trainer parses its own command line (multi-host flags)
     return int(module.main(argv[1:]) or 0)
-  return int(module.run(args) or 0)
+  code = int(module.run(args) or 0)
+  if args.command == 'eval' and args.ablation and code == 0:
+    code = int(importlib.import_module('eval.ablation').run(args) or 0)
+  return code
 
 
 if __name__ == '__main__':

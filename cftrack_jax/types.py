@@ -181,6 +181,7 @@ class TrackState:
   next_id: [] i32 the next free id; ids are unique within a scene across its cameras (each
     camera draws from its own disjoint block, see tracking.py).
   pre_image: [H,W,3] uint8 the previous input image.
+  time: [] f32 timestamp of the last update (s), for velocity propagation.
   """
   id: jax.Array
   cls: jax.Array
@@ -197,6 +198,7 @@ class TrackState:
   attribute: jax.Array
   next_id: jax.Array
   pre_image: jax.Array
+  time: jax.Array
 
 
 def empty_boxes(max_objs: int) -> Boxes:

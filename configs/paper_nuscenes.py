@@ -113,4 +113,5 @@ def get_config() -> ml_collections.ConfigDict:
   tr.eval_every = 5000               # steps between validations (0 = at the end only)
   tr.best_metric = 'loss'            # validation scalar (lower is better) for W/best
   tr.async_checkpoint = True
+  tr.max_minutes = 0.0               # wall-time budget (0 = none); the demo bounds its training
   return c

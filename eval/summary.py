@@ -22,7 +22,7 @@ DETECTION_COLUMNS = (
 COUNTS = frozenset({'ids', 'frag'})
 
 
-def _cell(value: Any, key: str = '') -> str:
+def cell(value: Any, key: str = '') -> str:
   if value is None or value != value:  # null in the JSON, or NaN
     return '-'
   return f'{int(value)}' if key in COUNTS else f'{value:.3f}'
@@ -38,19 +38,19 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def tracking_tables(tracking: Mapping[str, Any]) -> str:
   """The overall row and the per-class AMOTA row of metrics.json's "tracking" section."""
   overall = markdown_table([t for _, t in TRACKING_COLUMNS],
-                           [[_cell(tracking[k], k) for k, _ in TRACKING_COLUMNS]])
+                           [[cell(tracking[k], k) for k, _ in TRACKING_COLUMNS]])
   per_class = tracking['per_class_amota']
   classes = sorted(per_class)
-  per_class_table = markdown_table(classes, [[_cell(per_class[c]) for c in classes]])
+  per_class_table = markdown_table(classes, [[cell(per_class[c]) for c in classes]])
   return f'{overall}\n\nPer-class AMOTA:\n\n{per_class_table}'
 
 
 def detection_tables(detection: Mapping[str, Any]) -> str:
   """The overall row and the per-class AP row of metrics.json's "detection" section."""
   overall = markdown_table([t for _, t in DETECTION_COLUMNS],
-                           [[_cell(detection[k]) for k, _ in DETECTION_COLUMNS]])
+                           [[cell(detection[k]) for k, _ in DETECTION_COLUMNS]])
   per_class = detection['per_class_ap']  # the devkit's order: car, truck, bus, ...
-  per_class_table = markdown_table(list(per_class), [[_cell(v) for v in per_class.values()]])
+  per_class_table = markdown_table(list(per_class), [[cell(v) for v in per_class.values()]])
   return f'{overall}\n\nPer-class AP:\n\n{per_class_table}'
 
 

@@ -59,7 +59,8 @@ Config keys: total_steps (0 = train.epochs * task.steps_per_epoch), batch_size (
 learning_rate, init_from, seed, and train.{epochs, optimizer, lr_steps (epochs >= 1 or fractions
 of the run < 1; with total_steps set, one epoch = total_steps / epochs), log_every,
 checkpoint_every, keep, nan_policy, eval_every (0 = validate at the end only), best_metric,
-async_checkpoint}.
+async_checkpoint, max_minutes (0 = no limit: else the run ends, checkpointed and validated, at
+the first step past that wall time, counted from the first step)}.
 """
 
 from __future__ import annotations
@@ -373,6 +374,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
     if init_note:
       reporter.message(init_note)
 
+    max_s = 60.0 * float(tcfg.get('max_minutes', 0.0) or 0.0)
+    t_start = time.perf_counter()
     validate = task.eval_fn is not None and task.make_val_batches is not None
     val_batches = task.make_val_batches(config) if validate else []
     term_names: list[str] = []
@@ -402,7 +405,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
       pending.add(step, m, tokens)
       reporter.advance()
 
-      last = step == total_steps
+      out_of_time = bool(max_s) and time.perf_counter() - t_start > max_s
+      last = step == total_steps or out_of_time
       do_ckpt = step % tcfg.checkpoint_every == 0 or last
       do_eval = bool(val_batches) and (last or (tcfg.eval_every and step % tcfg.eval_every == 0))
       if step % tcfg.log_every == 0 or do_ckpt or do_eval:
@@ -415,6 +419,10 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
       if do_ckpt:
         ckpt.save(state, data.get_state(), step)
         last_saved = step
+      if out_of_time:
+        reporter.message(f'stopped at step {step} of {total_steps}: train.max_minutes='
+                         f'{tcfg.max_minutes} reached (rerun to continue from this checkpoint)')
+        break
     ckpt.wait()
   finally:
     ckpt.close()

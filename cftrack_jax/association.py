@@ -1,0 +1,312 @@
+"""Fixed-size association of K detections to M track slots (CFTrack's greedy matcher).
+
+The cost of pairing detection i with track j (DESIGN.md "Association") is
+
+    cost[i, j] = alpha * |p_i + D_i - p_j|^2 + beta * (d_i - d_j')^2 + delta * |v_i - v_j|^2
+
+* p: amodal centre, full-res pixels; D_i: the predicted displacement to the previous frame
+  (CenterTrack's `tracking`), so p_i + D_i is where detection i was one frame ago and p_j is where
+  track j was last seen.
+* d: depth (camera z) in metres. d_j' = d_j + vz_j * dt is the track's depth moved to the current
+  frame by its own velocity (dt = 0 gives the raw depth).
+* v: camera-frame velocity (x, y, z) in m/s.
+
+Units and scale. The three terms are kept in their natural units, so the weights carry them:
+alpha is per px^2, beta per m^2 and delta per (m/s)^2. Their ratios say how much of one error is
+worth how much of another: with alpha = 1, beta = 100 makes 1 m of depth disagreement cost as much
+as 10 px of displacement error, delta = 400 makes 1 m/s cost as much as 20 px. Nothing is
+normalised per box, which is what makes the pixel-only case (beta = delta = 0, any alpha > 0)
+rank pairs exactly as CenterTrack's squared pixel distance does.
+
+Gates (a gated pair can never match): same class, both slots valid (detection `valid`, track
+id >= 0), and either CenterTrack's area gate (squared pixel distance <= the area of BOTH boxes,
+i.e. distance <= sqrt(w h) of each) or a radius gate (pixel distance <= radius). Gates look at the
+pixel term only, so adding depth / velocity terms re-ranks candidates but never admits a pair that
+CenterTrack would have rejected.
+
+Matchers over the same cost and gates:
+* `greedy_match`: rows in order (detections in descending score) each take their cheapest free
+  track, exactly CenterTrack's `greedy_assignment`. Two exact implementations: parallel rounds
+  (`_greedy_rounds`, proof there: a handful of wide steps instead of one step per row) and the
+  literal row-by-row loop (`_greedy_sequential`, a `lax.while_loop` bounded by the number of
+  valid rows, so padded rows cost nothing); 'auto' picks per backend.
+* `hungarian_match`: optimal assignment (optax.assignment.hungarian_algorithm); pairs through a
+  gate are rejected afterwards, as CenterTrack's `--hungarian` does.
+* `soft_match`: a differentiable relaxation (row softmin or Sinkhorn with a dustbin) whose
+  gradients reach alpha, beta, delta and every detection / track input.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from cftrack_jax import types
+
+GATES = ('area', 'radius')
+MATCHERS = ('greedy', 'hungarian')
+
+
+class Costs(NamedTuple):
+  """Pairwise terms between K detections and M tracks.
+
+  cost: [K,M] f32 the weighted cost; allowed: [K,M] bool the pairs that pass every gate;
+  pixel: [K,M] f32 squared pixel distance |p_i + D_i - p_j|^2 (what the gates look at).
+  """
+  cost: jax.Array
+  allowed: jax.Array
+  pixel: jax.Array
+
+
+def _is_zero(x) -> bool:
+  return isinstance(x, (int, float)) and x == 0
+
+
+def first_argmin(x, axis: int = -1):
+  """np.argmin (first index of the minimum) as two plain reductions (XLA:CPU's variadic argmin
+  reduction is several times slower). All-inf rows give 0, as np.argmin."""
+  m = jnp.min(x, axis=axis, keepdims=True)
+  n = x.shape[axis]
+  idx = jax.lax.broadcasted_iota(jnp.float32, x.shape, axis % x.ndim)
+  return jnp.min(jnp.where(x == m, idx, jnp.float32(n)), axis=axis).astype(jnp.int32) % n
+
+
+def _box_area(bbox):
+  return (bbox[..., 2] - bbox[..., 0]) * (bbox[..., 3] - bbox[..., 1])
+
+
+def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
+                   gate: str = 'area', radius: float = 0.0, dt=0.0) -> Costs:
+  """The cost matrix and the gate mask of one frame.
+
+  Args:
+    dets: K detection slots (any order; the matchers read rows in index order).
+    tracks: M track slots.
+    alpha, beta, delta: [] weights (px^-2, m^-2, (m/s)^-2); may be traced (differentiable).
+    gate: 'area' (CenterTrack) or 'radius' (pixel distance <= radius, full-res px).
+    radius: the radius gate's radius (full-res px).
+    dt: [] seconds since the tracks were last updated (moves the track depth by vz * dt).
+  Returns: Costs with [K,M] arrays.
+  """
+  if gate not in GATES:
+    raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
+  # Written per component: on XLA:CPU a reduction over a trailing axis of 2 or 3 costs far
+  # more than the arithmetic itself. Terms whose weight is a literal 0 are skipped.
+  prev = dets.center + dets.tracking                                   # [K,2]
+  dx = prev[:, None, 0] - tracks.center[None, :, 0]
+  dy = prev[:, None, 1] - tracks.center[None, :, 1]
+  pixel = dx * dx + dy * dy                                            # [K,M]
+  cost = alpha * pixel
+  if not _is_zero(beta):
+    track_depth = tracks.depth + tracks.velocity[:, 2] * dt
+    dd = dets.depth[:, None] - track_depth[None, :]
+    cost = cost + beta * (dd * dd)
+  if not _is_zero(delta):
+    vel = sum(jnp.square(dets.velocity[:, None, a] - tracks.velocity[None, :, a]) for a in range(3))
+    cost = cost + delta * vel
+  allowed = (dets.valid[:, None] & (tracks.id[None, :] >= 0)
+             & (dets.cls[:, None] == tracks.cls[None, :]))
+  if gate == 'area':
+    allowed &= ((pixel <= _box_area(dets.bbox)[:, None])
+                & (pixel <= _box_area(tracks.bbox)[None, :]))
+  else:
+    allowed &= pixel <= radius * radius
+  return Costs(cost=jnp.asarray(cost), allowed=jnp.asarray(allowed), pixel=jnp.asarray(pixel))
+
+
+# ----------------------------------------------------------------------------- greedy
+def _greedy_rounds(cost, allowed):
+  """Row-order greedy matching by parallel rounds; returns (row_to_col [K] i32, -1 = none).
+
+  Each round, every unresolved row proposes its cheapest allowed free column (first index on
+  ties, like np.argmin). A row with no such column is resolved as unmatched. A row that proposes
+  column c is resolved with c if no EARLIER unresolved row has c among its allowed columns.
+  Used columns leave the free set; repeat until every row is resolved.
+
+  Why this equals the sequential loop (row i takes the cheapest allowed column not taken by
+  rows < i), by induction over rounds, with the invariant "every resolved row holds its
+  sequential choice":
+  * A later row j > i resolved earlier took a column that is not allowed for i (i was an earlier
+    unresolved row when j won), so it never shrinks i's candidates. Earlier resolved rows hold
+    their sequential choices by induction. So i's current candidates are a superset of its
+    sequential candidates minus the columns that still-unresolved earlier rows will take.
+  * Those earlier unresolved rows can only ever take columns allowed for them, which excludes
+    the proposal c. Removing other columns from a set keeps its first minimum c the first
+    minimum, so c is i's sequential choice. If i has no candidate now, it has none sequentially.
+  * The first unresolved row always wins, so there are at most K rounds; with gated costs (each
+    detection sees a few tracks) the chains of conflicts are short and a few rounds suffice.
+  (The weaker rule "no earlier row PROPOSES c" is wrong: an earlier row that loses its first
+  choice may fall back to c later.)
+  """
+  k, m = cost.shape
+  inf = jnp.asarray(jnp.inf, cost.dtype)
+  c = jnp.where(allowed, cost, inf)
+  rows = jnp.arange(k)
+  earlier = rows[:, None] < rows[None, :]                              # [k', i]: k' < i
+  cols = jnp.arange(m)
+
+  def cond(carry):
+    _, _, unresolved = carry
+    return jnp.any(unresolved)
+
+  def body(carry):
+    match, free, unresolved = carry
+    masked = jnp.where(free[None, :] & unresolved[:, None], c, inf)    # [K,M]
+    has = jnp.min(masked, axis=1) < inf
+    prop = first_argmin(masked, axis=1)                                # [K]
+    # blocked[i]: some earlier unresolved row k' has prop[i] allowed and still free.
+    col_allowed = jnp.take(allowed & free[None, :], prop, axis=1)      # [k', i]
+    blocked = jnp.any(col_allowed & unresolved[:, None] & earlier, axis=0)
+    win = unresolved & has & ~blocked
+    match = jnp.where(win, prop, match)
+    taken = jnp.any((prop[:, None] == cols[None, :]) & win[:, None], axis=0)
+    free = free & ~taken
+    unresolved = unresolved & has & ~win
+    return match, free, unresolved
+
+  init = (jnp.full((k,), -1, jnp.int32), jnp.ones((m,), bool), jnp.any(allowed, axis=1))
+  match, _, _ = jax.lax.while_loop(cond, body, init)
+  return match
+
+
+def _greedy_sequential(cost, allowed, valid_rows):
+  """The literal CenterTrack loop: row i takes argmin of the free allowed columns.
+
+  Rows are visited in index order up to the last valid row (a `lax.while_loop`, so padded rows
+  cost nothing). Returns row_to_col [K] i32 (-1 = none).
+  """
+  k, m = cost.shape
+  inf = jnp.asarray(jnp.inf, cost.dtype)
+  c = jnp.where(allowed, cost, inf)
+  n = jnp.max(jnp.where(valid_rows, jnp.arange(k) + 1, 0))
+
+  def body(carry):
+    i, match, free = carry
+    row = jnp.where(free, c[i], inf)
+    j = first_argmin(row)
+    ok = row[j] < inf
+    match = match.at[i].set(jnp.where(ok, j, -1))
+    free = free.at[j].set(free[j] & ~ok)
+    return i + 1, match, free
+
+  init = (jnp.asarray(0), jnp.full((k,), -1, jnp.int32), jnp.ones((m,), bool))
+  _, match, _ = jax.lax.while_loop(lambda s: s[0] < n, body, init)
+  return match
+
+
+def greedy_match(costs: Costs, method: str = 'auto') -> jax.Array:
+  """CenterTrack's greedy_assignment over gated costs: row_to_col [K] i32 (-1 = unmatched).
+
+  method: 'rounds' (`_greedy_rounds`: a few wide steps), 'sequential' (one narrow step per
+  valid row) or 'auto': sequential on CPU, where XLA's per-iteration overhead is small and the
+  narrow steps win (eval/bench_track.py: 1.4 ms vs 3.3 ms for 64 frames of K=100 x M=128),
+  rounds on accelerators, where every while-loop iteration costs a host round trip. Both give
+  the same matches.
+  """
+  if method == 'auto':
+    method = 'sequential' if jax.default_backend() == 'cpu' else 'rounds'
+  if method == 'rounds':
+    return _greedy_rounds(costs.cost, costs.allowed)
+  if method == 'sequential':
+    return greedy_match_sequential(costs)
+  raise ValueError(f"greedy method must be 'auto', 'rounds' or 'sequential', got {method!r}")
+
+
+def greedy_match_sequential(costs: Costs) -> jax.Array:
+  """Same result as greedy_match, one row at a time (a lax.while_loop over the valid rows)."""
+  return _greedy_sequential(costs.cost, costs.allowed, jnp.any(costs.allowed, axis=1))
+
+
+# ----------------------------------------------------------------------------- hungarian
+def hungarian_match(costs: Costs) -> jax.Array:
+  """Minimum-cost assignment; pairs outside a gate are dropped afterwards. row_to_col [K] i32.
+
+  Gated pairs get a cost larger than any sum of allowed costs, so the optimum first uses as few
+  gated pairs as possible and then minimises the allowed cost; the gated pairs it still needs
+  for a full min(K, M) assignment are rejected (CenterTrack: "D > 1e16 rejected").
+  """
+  k, m = costs.cost.shape
+  finite = jnp.where(costs.allowed, costs.cost, 0.0)
+  penalty = 1.0 + 2.0 * jnp.sum(jnp.abs(finite))
+  c = jnp.where(costs.allowed, costs.cost, penalty)
+  rows, cols = optax.assignment.hungarian_algorithm(c)
+  ok = costs.allowed[rows, cols]
+  return jnp.full((k,), -1, jnp.int32).at[rows].set(jnp.where(ok, cols, -1).astype(jnp.int32))
+
+
+def match(costs: Costs, matcher: str = 'greedy') -> jax.Array:
+  """Dispatch on the matcher name ('greedy' | 'hungarian'); returns row_to_col [K] i32."""
+  if matcher == 'greedy':
+    return greedy_match(costs)
+  if matcher == 'hungarian':
+    return hungarian_match(costs)
+  raise ValueError(f'association matcher must be one of {MATCHERS}, got {matcher!r}')
+
+
+def col_to_row(row_to_col: jax.Array, num_cols: int) -> jax.Array:
+  """Inverse of a one-to-one row_to_col [K]: col_to_row [num_cols] i32 (-1 = unmatched)."""
+  k = row_to_col.shape[0]
+  target = jnp.where(row_to_col >= 0, row_to_col, num_cols)           # dump column
+  out = jnp.full((num_cols + 1,), -1, jnp.int32).at[target].set(jnp.arange(k, dtype=jnp.int32))
+  return out[:num_cols]
+
+
+# ----------------------------------------------------------------------------- soft
+def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhorn',
+               num_iters: int = 50) -> jax.Array:
+  """Differentiable assignment probabilities over the gated costs.
+
+  Every row and column gets a dustbin ("unmatched") with cost `unmatched_cost`; a pair outside
+  the gates has probability 0 (the gate mask itself carries no gradient).
+  * 'softmin': each row softmins over its allowed columns and its dustbin (rows compete, columns
+    do not).
+  * 'sinkhorn': log-domain Sinkhorn on the (K+1) x (M+1) matrix with the dustbins (SuperGlue's
+    construction): rows and columns sum to 1 except the dustbins, which absorb the slack.
+  As temperature -> 0, row argmaxes agree with the greedy matcher on well-separated costs
+  (each row's cheapest column is much cheaper than its alternatives and conflict-free).
+
+  Args:
+    costs: Costs of K detections and M tracks.
+    temperature: [] > 0, in cost units (px^2 when alpha = 1).
+    unmatched_cost: [] the dustbin cost (a pair costlier than this prefers to stay unmatched).
+    method: 'sinkhorn' or 'softmin'; num_iters: Sinkhorn iterations.
+  Returns: [K, M+1] probabilities, column M = unmatched.
+  """
+  k, m = costs.cost.shape
+  neg = jnp.asarray(-1e30, costs.cost.dtype)
+  logits = jnp.where(costs.allowed, -costs.cost / temperature, neg)
+  dust = -unmatched_cost / temperature
+  if method == 'softmin':
+    full = jnp.concatenate([logits, jnp.broadcast_to(dust, (k, 1))], axis=1)
+    return jax.nn.softmax(full, axis=1)
+  if method != 'sinkhorn':
+    raise ValueError(f"soft_match method must be 'sinkhorn' or 'softmin', got {method!r}")
+  z = jnp.concatenate([
+      jnp.concatenate([logits, jnp.broadcast_to(dust, (k, 1))], axis=1),
+      jnp.concatenate([jnp.broadcast_to(dust, (1, m)), jnp.zeros((1, 1), logits.dtype)], 1),
+  ], axis=0)                                                           # [K+1, M+1]
+  # Marginals: 1 per real row / column, the dustbins take the other side's count.
+  log_mu = jnp.log(jnp.concatenate([jnp.ones((k,)), jnp.asarray([float(m)])]))
+  log_nu = jnp.log(jnp.concatenate([jnp.ones((m,)), jnp.asarray([float(k)])]))
+
+  def step(uv, _):
+    u, v = uv
+    u = log_mu - jax.nn.logsumexp(z + v[None, :], axis=1)
+    v = log_nu - jax.nn.logsumexp(z + u[:, None], axis=0)
+    return (u, v), None
+
+  (u, v), _ = jax.lax.scan(step, (jnp.zeros(k + 1), jnp.zeros(m + 1)), None, length=num_iters)
+  p = jnp.exp(z + u[:, None] + v[None, :])
+  return p[:k]
+
+
+def associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
+              gate: str = 'area', radius: float = 0.0, matcher: str = 'greedy',
+              dt=0.0) -> tuple[jax.Array, jax.Array]:
+  """Hard association of one frame: (row_to_col [K] i32, col_to_row [M] i32), -1 = unmatched."""
+  costs = pairwise_costs(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
+  r2c = match(costs, matcher)
+  return r2c, col_to_row(r2c, tracks.id.shape[0])

@@ -1,0 +1,240 @@
+"""Perturbed ground truth as `types.Detections`: a detect_fn for the tracker without a network.
+
+`detect(noise, frame, pre_hm, pre_image, extra)` has the detect_fn signature of
+`tracking.track_scene`, so the same scan, association and state code runs on ground truth
+(`cftrack track --detections gt --noise k=v,...`). The true displacement of a box is its centre
+where it was last seen (`GTInput.pre_boxes`: the previous frame, or up to `lookback` frames back
+for an object that was hidden in between, matched by track_id) minus its centre now, so a frozen
+coasting track is met exactly. An object never seen before gets the displacement NEW_SHIFT,
+which points far outside every image: ground truth knows it is new, so it cannot take another
+object's track (a network's displacement for a new object is arbitrary; with it, greedy
+matching lets a new object near a parked row take a neighbour's track). Noise (`Noise` fields):
+
+* center_px: std (full-res px) of the Gaussian added to the 2D centre (and the box with it) and,
+  independently, to the displacement;
+* depth_m: std of the depth noise (m); the 3D centre moves as the unprojection of the noisy
+  centre and depth does, so that centre, depth and location stay consistent;
+* velocity_mps: std of the velocity noise on the camera x and z axes (m/s);
+* drop: the probability that a true box is missed;
+* fp: the expected number of false boxes per frame (each of `num_fp_slots` slots fires with
+  probability fp / num_fp_slots): a random position, the size and class of a random true box (a
+  car's if there is none), depth 5..50 m, zero velocity and displacement;
+* seed: the random stream; the key of a frame is fold_in(key(seed, 'rbg'), extra.index).
+
+True boxes score 0.9 + 0.1 u and false boxes 0.3 + 0.6 u (u uniform), so high-score detections
+are mostly true; the slots are sorted by descending score as the decoder's are.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cftrack_jax import geometry
+from cftrack_jax import tracking
+from cftrack_jax import types
+
+NOISE_KEYS = ('center_px', 'depth_m', 'velocity_mps', 'drop', 'fp', 'seed')
+NEW_SHIFT = -1e5   # full-res px: the displacement of an object with no earlier sighting
+
+
+@struct.dataclass
+class Noise:
+  """Perturbation of the ground truth (see the module docstring); scalars, traced."""
+  center_px: jax.Array
+  depth_m: jax.Array
+  velocity_mps: jax.Array
+  drop: jax.Array
+  fp: jax.Array
+  seed: jax.Array
+  num_fp_slots: int = struct.field(pytree_node=False, default=8)
+
+  @classmethod
+  def create(cls, num_fp_slots: int = 8, **kw) -> 'Noise':
+    """Noise from keyword values (missing keys are 0); unknown keys raise ValueError."""
+    bad = sorted(set(kw) - set(NOISE_KEYS))
+    if bad:
+      raise ValueError(f'unknown noise key(s) {bad}; known: {list(NOISE_KEYS)}')
+    for key in ('center_px', 'depth_m', 'velocity_mps', 'fp'):
+      if float(kw.get(key, 0.0)) < 0:
+        raise ValueError(f'noise {key} must be >= 0, got {kw[key]}')
+    if not 0.0 <= float(kw.get('drop', 0.0)) <= 1.0:
+      raise ValueError(f"noise drop must be in [0, 1], got {kw['drop']}")
+    f = lambda k: jnp.float32(kw.get(k, 0.0))
+    return cls(center_px=f('center_px'), depth_m=f('depth_m'),
+               velocity_mps=f('velocity_mps'), drop=f('drop'), fp=f('fp'),
+               seed=jnp.int32(int(kw.get('seed', 0))), num_fp_slots=num_fp_slots)
+
+  @classmethod
+  def parse(cls, text: str, num_fp_slots: int = 8) -> 'Noise':
+    """From the command line's 'k=v,k=v' (e.g. 'center_px=2,drop=0.1,seed=3')."""
+    kw = {}
+    for item in filter(None, (s.strip() for s in text.split(','))):
+      if '=' not in item:
+        raise ValueError(f'--noise item {item!r} is not key=value')
+      key, value = item.split('=', 1)
+      try:
+        kw[key.strip()] = float(value)
+      except ValueError as e:
+        raise ValueError(f'--noise {key.strip()}: {value!r} is not a number') from e
+    return cls.create(num_fp_slots=num_fp_slots, **kw)
+
+
+@struct.dataclass
+class GTInput:
+  """The per-frame `extra` of the gt detect_fn, O slots each.
+
+  boxes: this frame's Boxes. pre_boxes: Boxes where the objects were last seen before this frame
+  (any slot order; matched by track_id; see `last_seen`). index: [] i32 unique per
+  (scene, camera, frame), keys the noise.
+  """
+  boxes: types.Boxes
+  pre_boxes: types.Boxes
+  index: jax.Array
+
+
+def true_displacement(boxes: types.Boxes, pre_boxes: types.Boxes) -> jax.Array:
+  """[O,2] last-seen centre minus current centre by track_id (NEW_SHIFT where never seen)."""
+  same = ((boxes.track_id[:, None] == pre_boxes.track_id[None, :])
+          & boxes.mask[:, None] & pre_boxes.mask[None, :] & (boxes.track_id[:, None] >= 0))
+  found = jnp.any(same, axis=1)
+  prev = pre_boxes.center[jnp.argmax(same, axis=1)]
+  return jnp.where(found[:, None], prev - boxes.center, NEW_SHIFT)
+
+
+def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) -> types.Detections:
+  """Perturbed ground truth of one frame: Detections with K = O + noise.num_fp_slots slots."""
+  del pre_hm, pre_image
+  b = extra.boxes
+  o, f = b.mask.shape[0], noise.num_fp_slots
+  # One uniform draw for everything, normals by Box-Muller: on CPU each random op compiles its
+  # own generator kernel, and the scene scan is compiled once per shape anyway.
+  key = jax.random.fold_in(jax.random.key(noise.seed, impl='rbg'), extra.index)
+  uni = jax.random.uniform(key, (2 * o + 7 * f + 8 * o,), minval=1e-7, maxval=1.0)
+  u1, u2 = uni[2 * o + 7 * f:].reshape(2, 4 * o)
+  radius = jnp.sqrt(-2.0 * jnp.log(u1))
+  nrm = jnp.concatenate([radius * jnp.cos(2 * jnp.pi * u2),
+                         radius * jnp.sin(2 * jnp.pi * u2)]).reshape(8, o)
+  u_keep, u_score = uni[:o], uni[o:2 * o]
+  u_fp = uni[2 * o:2 * o + 7 * f].reshape(7, f)
+  # True boxes.
+  d_center = nrm[0:2].T * noise.center_px
+  center = b.center + d_center
+  tracking = true_displacement(b, extra.pre_boxes) + nrm[2:4].T * noise.center_px
+  depth = b.depth + nrm[4] * noise.depth_m
+  # The 3D centre moves with the noisy centre and depth; written as a difference so that zero
+  # noise returns the true location exactly (centres of truncated boxes can be far outside
+  # the image, where re-unprojecting in float32 would not).
+  location = b.location + (geometry.unproject_2d_to_3d(center, depth, frame.calib)
+                           - geometry.unproject_2d_to_3d(b.center, b.depth, frame.calib))
+  velocity = b.velocity + jnp.stack(
+      [nrm[5] * noise.velocity_mps, jnp.zeros(o), nrm[6] * noise.velocity_mps], -1)
+  keep = b.mask & (u_keep >= noise.drop)
+  true = types.Detections(
+      score=0.9 + 0.1 * u_score, cls=b.cls, center=center,
+      bbox=b.bbox + jnp.tile(d_center, (1, 2)), tracking=tracking, depth=depth, dim=b.dim,
+      rot_y=b.rot_y, velocity=velocity, attribute=b.attribute, location=location, valid=keep)
+  # False boxes: the class and size of a random true box, anywhere in the image.
+  img_wh = 2.0 * frame.calib[:2, 2]
+  n_true = jnp.sum(b.mask)
+  has = n_true > 0
+  pick = jnp.floor(u_fp[0] * n_true)                                  # which true box, [f]
+  donor = jnp.argmax((jnp.cumsum(b.mask)[None, :] > pick[:, None]) & b.mask[None, :], axis=1)
+  wh = jnp.where(has, b.bbox[donor, 2:] - b.bbox[donor, :2], 100.0)
+  wh = jnp.maximum(wh, 8.0)
+  fp_center = u_fp[1:3].T * img_wh
+  fp_depth = 5.0 + 45.0 * u_fp[3]
+  fires = u_fp[4] < noise.fp / f
+  false = types.Detections(
+      score=0.3 + 0.6 * u_fp[5],
+      cls=jnp.where(has, b.cls[donor], 0).astype(jnp.int32), center=fp_center,
+      bbox=jnp.concatenate([fp_center - wh / 2, fp_center + wh / 2], -1),
+      tracking=jnp.zeros((f, 2)), depth=fp_depth,
+      dim=jnp.where(has, b.dim[donor], jnp.asarray([1.5, 1.8, 4.5])),
+      rot_y=jnp.zeros((f,)), velocity=jnp.zeros((f, 3)),
+      attribute=jnp.where(has, b.attribute[donor], -1).astype(jnp.int32),
+      location=geometry.unproject_2d_to_3d(fp_center, fp_depth, frame.calib), valid=fires)
+  dets = jax.tree.map(lambda a, c: jnp.concatenate([a, c]).astype(a.dtype), true, false)
+  order = jnp.argsort(jnp.where(dets.valid, -dets.score, jnp.inf), stable=True)
+  return jax.tree.map(lambda x: x[order], dets)
+
+
+# ----------------------------------------------------------------------------- host side
+def blank_frame(calib, cam_to_ego, ego_to_global, timestamp: float, image_wh, input_hw,
+                down_ratio: int = 4, valid: bool = True) -> types.Frame:
+  """A types.Frame without pixels or radar (NumPy leaves) for tracking ground truth.
+
+  The images are zeros at input size input_hw = (H, W) and the affine maps are CenterNet's
+  centred, aspect-preserving ones from the full-res image_wh = (W, H): the pre_hm rendered by
+  the tracker then lives at the network's input resolution, as it would with a network.
+  """
+  h, w = input_hw
+  full_w, full_h = image_wh
+  c = np.array([full_w / 2.0, full_h / 2.0], np.float32)
+  s = float(max(full_w, full_h))
+  return types.Frame(
+      image=np.zeros((h, w, 3), np.uint8), pre_image=np.zeros((h, w, 3), np.uint8),
+      calib=np.asarray(calib, np.float32),
+      trans_input=geometry.get_affine_transform(c, s, (w, h)),
+      trans_output=geometry.get_affine_transform(c, s, (w // down_ratio, h // down_ratio)),
+      radar=np.zeros((1, types.NUM_RADAR_FEATURES), np.float32), radar_mask=np.zeros((1,), bool),
+      pc_dep=np.zeros((h // down_ratio, w // down_ratio, 3), np.float32),
+      cam_to_ego=np.asarray(cam_to_ego, np.float32),
+      ego_to_global=np.asarray(ego_to_global, np.float32),
+      timestamp=np.float32(timestamp), valid=np.bool_(valid))
+
+
+def last_seen(boxes_seq, lookback: int = 3) -> list[types.Boxes]:
+  """For each frame f, the Boxes (NumPy) of its objects as last seen in frames f-lookback..f-1.
+
+  Slot i of the result is the latest earlier sighting of the object in slot i of frame f
+  (mask False where there is none, e.g. on the first frame).
+  """
+  out = []
+  for f, cur in enumerate(boxes_seq):
+    prev = jax.tree.map(np.copy, cur)
+    found = np.zeros_like(cur.mask)
+    for g in range(f - 1, max(f - lookback, 0) - 1, -1):
+      b = boxes_seq[g]
+      where = {int(tid): j for j, tid in enumerate(b.track_id) if b.mask[j]}
+      for i, tid in enumerate(cur.track_id):
+        j = where.get(int(tid))
+        if cur.mask[i] and not found[i] and j is not None:
+          for name in ('bbox', 'center', 'location', 'depth', 'dim', 'rot_y', 'alpha', 'velocity'):
+            getattr(prev, name)[i] = getattr(b, name)[j]
+          found[i] = True
+    out.append(prev.replace(mask=found))
+  return out
+
+
+def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
+             index_base: int = 0, down_ratio: int = 4, lookback: int = 3):
+  """tracking.Scene of one (scene, camera) sequence of ground truth, padded to num_frames.
+
+  Args:
+    records: the sequence's samples in time order, objects with the fields of
+      data.nuscenes_reader.SampleRecord (boxes, calib, cam_to_ego, ego_to_global, timestamp in
+      microseconds, image_size).
+    input_hw: (H, W) of the (blank) input images; num_frames: T >= len(records) (default: len).
+    id_base: the camera's id block (tracking.camera_id_base); index_base: added to the frame
+      index to key the noise (make it unique per sequence).
+  Returns: tracking.Scene with NumPy leaves [T,...]; padding frames repeat the last frame with
+    valid False.
+  """
+  n = len(records)
+  t = n if num_frames is None else num_frames
+  if n == 0 or t < n:
+    raise ValueError(f'gt_scene: {n} records do not fit num_frames={num_frames}')
+  t0 = records[0].timestamp
+  seen = last_seen([r.boxes for r in records], lookback)
+  frames, extras = [], []
+  for f in range(t):
+    r = records[min(f, n - 1)]
+    frames.append(blank_frame(r.calib, r.cam_to_ego, r.ego_to_global, (r.timestamp - t0) * 1e-6,
+                              r.image_size, input_hw, down_ratio, valid=f < n))
+    extras.append(GTInput(boxes=r.boxes, pre_boxes=seen[min(f, n - 1)],
+                          index=np.int32(index_base + f)))
+  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
+  return tracking.Scene(frames=stack(frames), extra=stack(extras), id_base=np.int32(id_base))

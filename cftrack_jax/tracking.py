@@ -1,0 +1,321 @@
+"""The tracker: TrackState lifecycle and the per-scene `lax.scan` of detect -> associate -> update.
+
+CenterTrack's tracker (reference §7) with fixed shapes. A (scene, camera) sequence owns M track
+slots (`types.TrackState`). Each frame:
+
+1. `render_pre_hm` draws the previous-detection heatmap from the active tracks (peak 1, radius
+   from the input-space box, CenterTrack §7.1);
+2. `detect_fn(params, frame, pre_hm, pre_image, extra) -> types.Detections` (the network +
+   fusion + decode, or perturbed ground truth, `gt_detections.detect`);
+3. `update`: detections with score <= track_thresh are ignored (CenterTrack's out_thresh), the
+   rest are associated to the live tracks (`association.py`); a matched track takes the
+   detection's values (age 1, active + 1); an unmatched detection with score > new_thresh opens
+   a track with a fresh id, one with a lower score is dropped; an unmatched track coasts
+   (age + 1, active 0) for at most `max_age` frames, either frozen (CenterTrack) or moved by its
+   own velocity (`propagate`).
+
+Conventions that differ from the flags of CenterTrack's code:
+* `max_age` counts the frames a track may stay unmatched: 0 = die at once (CenterTrack's
+  default `--max_age -1`), n = coast n frames (CenterTrack's `--max_age n+1`).
+* Propagation (cfg.track.propagate) moves a coasting track by its camera-frame velocity:
+  location += v * dt, depth = location.z, the centre is re-projected with the frame's calib and
+  the 2D box is shifted with it and scaled by old/new depth. The approximation: the camera is
+  taken as static over dt (the ego motion between frames is not applied; radar velocities are
+  ego-motion compensated, so v is the object's own motion expressed in camera axes).
+* Ids are unique within a scene across cameras: camera c of a scene draws ids from its own block
+  `c * ID_BLOCK + 1, c * ID_BLOCK + 2, ...` (`id_base = c * ID_BLOCK`). Disjoint blocks need no
+  communication between the vmapped camera sequences, which a shared counter would.
+* Reported per frame (`FrameOutput`): the tracks matched or opened this frame (age 1) with score
+  > track_thresh; coasting tracks too if `report_lost` (CenterTrack returns them; with its
+  default max_age there are none).
+
+`track_scene` is one `lax.scan` over the (padded) frames of a scene; padded frames (frame.valid
+False) leave the state untouched and report nothing. `track_scenes` vmaps it over scenes and
+cameras; `track_scene_loop` runs the same jitted `step` from Python, frame by frame.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from cftrack_jax import association
+from cftrack_jax import geometry
+from cftrack_jax import types
+
+ID_BLOCK = 1_000_000
+DetectFn = Callable[..., types.Detections]
+
+
+@struct.dataclass
+class TrackConfig:
+  """cfg.track as a pytree: the cost weights are traced (differentiable, no recompile when they
+  change); everything that changes control flow or shapes is static."""
+  alpha: jax.Array
+  beta: jax.Array
+  delta: jax.Array
+  num_slots: int = struct.field(pytree_node=False, default=128)
+  gate: str = struct.field(pytree_node=False, default='area')
+  radius: float = struct.field(pytree_node=False, default=0.0)
+  matcher: str = struct.field(pytree_node=False, default='greedy')
+  new_thresh: float = struct.field(pytree_node=False, default=0.3)
+  track_thresh: float = struct.field(pytree_node=False, default=0.1)
+  pre_thresh: float = struct.field(pytree_node=False, default=0.1)
+  max_age: int = struct.field(pytree_node=False, default=0)
+  propagate: bool = struct.field(pytree_node=False, default=False)
+  report_lost: bool = struct.field(pytree_node=False, default=False)
+
+  @classmethod
+  def from_config(cls, t, **overrides) -> 'TrackConfig':
+    """From cfg.track (an ml_collections.ConfigDict or a dict), with keyword overrides."""
+    get = lambda k, d: overrides.get(k, t.get(k, d))
+    out = cls(
+        alpha=jnp.float32(get('alpha', 1.0)), beta=jnp.float32(get('beta', 0.0)),
+        delta=jnp.float32(get('delta', 0.0)), num_slots=int(get('num_slots', 128)),
+        gate=str(get('gate', 'area')), radius=float(get('radius', 0.0)),
+        matcher=str(get('matcher', 'greedy')), new_thresh=float(get('new_thresh', 0.3)),
+        track_thresh=float(get('track_thresh', 0.1)), pre_thresh=float(get('pre_thresh', 0.1)),
+        max_age=int(get('max_age', 0)), propagate=bool(get('propagate', False)),
+        report_lost=bool(get('report_lost', False)))
+    if out.gate not in association.GATES:
+      raise ValueError(f'cfg.track.gate must be one of {association.GATES}, got {out.gate!r}')
+    if out.matcher not in association.MATCHERS:
+      raise ValueError(
+          f'cfg.track.matcher must be one of {association.MATCHERS}, got {out.matcher!r}')
+    if out.gate == 'radius' and out.radius <= 0:
+      raise ValueError(f"cfg.track.radius must be > 0 with gate 'radius', got {out.radius}")
+    if out.num_slots < 1 or out.max_age < 0:
+      raise ValueError(f'cfg.track.num_slots must be >= 1 and max_age >= 0, got '
+                       f'{out.num_slots} and {out.max_age}')
+    return out
+
+
+@struct.dataclass
+class FrameOutput:
+  """What the tracker reports for one frame, M slots (valid marks the reported ones).
+
+  id: [M] i32; score: [M]; cls: [M] i32; location: [M,3] camera-frame box centre; dim: [M,3]
+  (h, w, l); rot_y: [M]; velocity: [M,3] camera frame; attribute: [M] i32; center: [M,2] and
+  bbox: [M,4] full-res px; age: [M] i32; valid: [M] bool.
+  """
+  id: jax.Array
+  score: jax.Array
+  cls: jax.Array
+  location: jax.Array
+  dim: jax.Array
+  rot_y: jax.Array
+  velocity: jax.Array
+  attribute: jax.Array
+  center: jax.Array
+  bbox: jax.Array
+  age: jax.Array
+  valid: jax.Array
+
+
+@struct.dataclass
+class Scene:
+  """One padded (scene, camera) sequence for track_scene; T frames.
+
+  frames: types.Frame with a leading [T] axis; extra: any pytree with a leading [T] axis handed
+  to detect_fn frame by frame (ground-truth boxes for gt_detections, or None); id_base: [] i32.
+  """
+  frames: types.Frame
+  extra: Any
+  id_base: jax.Array
+
+
+def init_state(num_slots: int, image_hw, id_base=0) -> types.TrackState:
+  """An empty tracker: M = num_slots slots, pre_image zeros [H,W,3] (image_hw = input (H, W))."""
+  m = num_slots
+  f = lambda *s: jnp.zeros((m,) + s, jnp.float32)
+  h, w = image_hw
+  return types.TrackState(
+      id=jnp.full((m,), -1, jnp.int32), cls=jnp.full((m,), -1, jnp.int32), center=f(2),
+      bbox=f(4), depth=f(), velocity=f(3), score=f(), age=jnp.zeros((m,), jnp.int32),
+      active=jnp.zeros((m,), jnp.int32), location=f(3), dim=f(3), rot_y=f(),
+      attribute=jnp.full((m,), -1, jnp.int32),
+      next_id=jnp.asarray(id_base, jnp.int32) + 1,
+      pre_image=jnp.zeros((h, w, 3), jnp.uint8), time=jnp.float32(-1.0))
+
+
+# ----------------------------------------------------------------------------- pre_hm
+def render_pre_hm(state: types.TrackState, trans_input, input_hw, pre_thresh: float,
+                  chunk: int = 16) -> jax.Array:
+  """CenterTrack's previous-detection heatmap at input resolution: [H,W,1] f32.
+
+  Tracks with id >= 0, active > 0 and score >= pre_thresh; the full-res box is mapped by
+  trans_input [2,3] and clipped to the input image; radius = int(gaussian_radius(ceil h,
+  ceil w)) at the integer box centre, peak 1. Objects are drawn `chunk` at a time (memory
+  chunk x H x W) and max-merged.
+  """
+  h_in, w_in = input_hw
+  m = state.id.shape[0]
+  corners = state.bbox.reshape(m, 2, 2)
+  box = geometry.affine_transform(corners, trans_input).reshape(m, 4)
+  box = jnp.stack([jnp.clip(box[:, 0], 0, w_in - 1), jnp.clip(box[:, 1], 0, h_in - 1),
+                   jnp.clip(box[:, 2], 0, w_in - 1), jnp.clip(box[:, 3], 0, h_in - 1)], -1)
+  bh, bw = box[:, 3] - box[:, 1], box[:, 2] - box[:, 0]
+  keep = (state.id >= 0) & (state.active > 0) & (state.score >= pre_thresh) & (bh > 0) & (bw > 0)
+  radius = jnp.maximum(0.0, jnp.floor(geometry.gaussian_radius(jnp.ceil(bh), jnp.ceil(bw))))
+  ct = jnp.floor(jnp.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2], -1))
+  pad = (-m) % chunk
+  def padded(x, v):
+    return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], v, x.dtype)]).reshape(
+        (-1, chunk) + x.shape[1:])
+  xs = (padded(ct, 0.0), padded(radius, 0.0), padded(keep, False))
+
+  def draw(acc, x):
+    c, r, k = x
+    g = geometry.draw_gaussians((h_in, w_in), c, r, jnp.ones_like(r), k)
+    return jnp.maximum(acc, g.max(0)), None
+
+  hm, _ = jax.lax.scan(draw, jnp.zeros((h_in, w_in), jnp.float32), xs)
+  return hm[..., None]
+
+
+# ----------------------------------------------------------------------------- update
+def _propagate(state: types.TrackState, calib, dt) -> types.TrackState:
+  """Moves every slot by its velocity over dt (camera assumed static; see module docstring)."""
+  loc = state.location + state.velocity * dt
+  ok = loc[:, 2] > 0.5
+  loc = jnp.where(ok[:, None], loc, state.location)
+  center = geometry.project_to_image(loc[:, None, :], calib)[:, 0]
+  scale = jnp.where(ok, state.location[:, 2] / jnp.maximum(loc[:, 2], 0.5), 1.0)
+  half = 0.5 * (state.bbox[:, 2:] - state.bbox[:, :2]) * scale[:, None]
+  mid = 0.5 * (state.bbox[:, 2:] + state.bbox[:, :2]) + (center - state.center)
+  return state.replace(location=loc, depth=loc[:, 2], center=center,
+                       bbox=jnp.concatenate([mid - half, mid + half], -1))
+
+
+def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
+           cfg: TrackConfig) -> tuple[types.TrackState, FrameOutput]:
+  """One tracker step (CenterTrack's Tracker.step with fixed shapes).
+
+  Args:
+    state: M track slots. dets: K detections in descending score order. frame: the current
+      frame (calib, image, timestamp, valid are read). cfg: TrackConfig.
+  Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
+  """
+  m = state.id.shape[0]
+  first = state.time < 0
+  dt = jnp.where(first, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
+  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
+                                   radius=cfg.radius, matcher=cfg.matcher, dt=dt)
+  live = state.id >= 0
+  matched = c2r >= 0
+  coast = live & ~matched & (state.age <= cfg.max_age)  # age after this frame <= max_age + 1
+  # New tracks: unmatched confident detections fill the free slots in score order.
+  new_det = dets.valid & (r2c < 0) & (dets.score > cfg.new_thresh)
+  free = ~(matched | coast)
+  det_rank = jnp.cumsum(new_det) - 1                                  # [K]
+  slot_rank = jnp.where(free, jnp.cumsum(free) - 1, m)                # [M]
+  k = dets.score.shape[0]
+  det_of_rank = jnp.full((m + 1,), -1, jnp.int32).at[
+      jnp.where(new_det & (det_rank < m), det_rank, m)].set(jnp.arange(k, dtype=jnp.int32))
+  slot_det = det_of_rank.at[m].set(-1)[slot_rank]                   # [M] new det per free slot
+  opened = free & (slot_det >= 0)
+  src = jnp.where(matched, c2r, jnp.where(opened, slot_det, 0))
+  take = matched | opened
+  from_det = jax.tree.map(lambda x: x[src], dets)
+  old = _propagate(state, frame.calib, dt) if cfg.propagate else state
+
+  def pick(d, o):
+    sel = take.reshape(take.shape + (1,) * (d.ndim - 1))
+    return jnp.where(sel, d, o)
+
+  n_new = jnp.sum(opened)
+  open_rank = jnp.cumsum(opened) - 1          # ids in free-slot order of the opened tracks
+  new_id = jnp.where(matched | coast, state.id,
+                     jnp.where(opened, state.next_id + open_rank, -1)).astype(jnp.int32)
+  new = state.replace(
+      id=new_id,
+      cls=pick(from_det.cls, old.cls), center=pick(from_det.center, old.center),
+      bbox=pick(from_det.bbox, old.bbox), depth=pick(from_det.depth, old.depth),
+      velocity=pick(from_det.velocity, old.velocity), score=pick(from_det.score, old.score),
+      location=pick(from_det.location, old.location), dim=pick(from_det.dim, old.dim),
+      rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
+      age=jnp.where(take, 1, jnp.where(coast, state.age + 1, 0)).astype(jnp.int32),
+      active=jnp.where(matched, state.active + 1, jnp.where(opened, 1, 0)).astype(jnp.int32),
+      next_id=(state.next_id + n_new).astype(jnp.int32),
+      pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
+  report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
+  out = FrameOutput(
+      id=new.id, score=new.score, cls=new.cls, location=new.location, dim=new.dim,
+      rot_y=new.rot_y, velocity=new.velocity, attribute=new.attribute, center=new.center,
+      bbox=new.bbox, age=new.age, valid=report & frame.valid)
+  new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state)
+  return new, out
+
+
+# ----------------------------------------------------------------------------- scenes
+def step(detect_fn: DetectFn, params, state: types.TrackState, frame: types.Frame, extra,
+         cfg: TrackConfig, return_detections: bool = False):
+  """render pre_hm -> detect_fn -> associate + update, for one frame.
+
+  Returns (state, FrameOutput), or (state, (FrameOutput, Detections)) with return_detections.
+  """
+  pre_hm = render_pre_hm(state, frame.trans_input, frame.image.shape[:2], cfg.pre_thresh)
+  pre_image = jnp.where(state.time < 0, frame.image, state.pre_image)
+  dets = detect_fn(params, frame, pre_hm, pre_image, extra)
+  if dets.score.ndim != 1:
+    raise ValueError(f'detect_fn must return unbatched Detections [K], got score shape '
+                     f'{dets.score.shape}')
+  new, out = update(state, dets, frame, cfg)
+  return (new, (out, dets)) if return_detections else (new, out)
+
+
+def track_scene(detect_fn: DetectFn, params, scene: Scene, cfg: TrackConfig,
+                return_detections: bool = False):
+  """Tracks one (scene, camera) sequence as ONE lax.scan.
+
+  Returns (final state, outputs [T,M]), or (final state, (outputs, Detections [T,K])) with
+  return_detections (what the network saw each frame: export and the association ablation).
+  """
+  state0 = init_state(cfg.num_slots, scene.frames.image.shape[1:3], scene.id_base)
+
+  def body(state, xs):
+    frame, extra = xs
+    return step(detect_fn, params, state, frame, extra, cfg, return_detections)
+
+  return jax.lax.scan(body, state0, (scene.frames, scene.extra))
+
+
+def track_scenes(detect_fn: DetectFn, params, scenes: Scene, cfg: TrackConfig,
+                 return_detections: bool = False):
+  """track_scene vmapped over scenes and cameras: Scene leaves [S,C,T,...] -> outputs [S,C,T,M]."""
+  one = lambda s: track_scene(detect_fn, params, s, cfg, return_detections)
+  return jax.vmap(jax.vmap(one))(scenes)
+
+
+_STATIC = dict(static_argnums=0, static_argnames='return_detections')
+track_scene_jit = jax.jit(track_scene, **_STATIC)
+track_scenes_jit = jax.jit(track_scenes, **_STATIC)
+step_jit = jax.jit(step, **_STATIC)
+
+
+def track_scene_loop(detect_fn: DetectFn, params, scene: Scene,
+                     cfg: TrackConfig) -> tuple[types.TrackState, FrameOutput]:
+  """The same as track_scene_jit, one jitted `step` per frame from Python (tests, benchmarks)."""
+  state = init_state(cfg.num_slots, scene.frames.image.shape[1:3], scene.id_base)
+  outs = []
+  num_frames = scene.frames.valid.shape[0]
+  for t in range(num_frames):
+    frame, extra = jax.tree.map(lambda x, t=t: x[t], (scene.frames, scene.extra))
+    state, out = step_jit(detect_fn, params, state, frame, extra, cfg)
+    outs.append(out)
+  return state, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+
+
+def camera_id_base(camera_index) -> np.ndarray:
+  """The id block of camera `camera_index` within its scene (ids are id_base + 1, + 2, ...)."""
+  return np.asarray(camera_index, np.int32) * ID_BLOCK
+
+
+__all__ = ['ID_BLOCK', 'TrackConfig', 'FrameOutput', 'Scene', 'init_state', 'render_pre_hm',
+           'update', 'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
+           'track_scene_jit', 'track_scenes_jit', 'step_jit']

@@ -1,0 +1,208 @@
+"""`cftrack bench track`: the association and the scene scan against their references.
+
+Figures (flat, DESIGN.md: a ratio against a reference measured in the same run is
+`<what>_speedup` = reference time / our time):
+
+* association_ms: the vmapped, jitted greedy association (costs + matching) of `frames` frames of
+  K = 100 detection slots (40 valid) and M = 128 track slots (50 live), all frames in one call;
+  association_numpy_ms: CenterTrack's Tracker.step distance/gating + greedy_assignment loop in
+  NumPy on the same, unpadded inputs, frame after frame; association_speedup.
+  association_rounds_ms / association_sequential_ms: the two exact greedy implementations
+  ('auto', used for association_ms, picks one per backend).
+* track_scene_ms: `tracking.track_scene_jit` (one lax.scan) over a `scene_frames`-frame scene;
+  track_loop_ms: the Python loop of the jitted step over the same scene; track_scene_speedup.
+  track_ms_per_frame. With a network detect_fn: detect_ms_per_frame and detect_share (the
+  network's part of the scan's time, from the detect_fn jitted alone over the same frames).
+Times are medians over `repeats` runs after a warm-up (compilation excluded).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import types as pytypes
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cftrack_jax import association
+from cftrack_jax import gt_detections
+from cftrack_jax import tracking
+from cftrack_jax import types
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+  jax.block_until_ready(fn())
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    times.append(time.perf_counter() - t0)
+  return 1e3 * float(np.median(times))
+
+
+def centertrack_step_numpy(dets_ct, dets_tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
+  """CenterTrack's Tracker.step distance, gates and greedy_assignment (reference §7.2)."""
+  n, m = len(dets_ct), len(tr_ct)
+  dets = dets_ct + dets_tracking
+  item_size = (det_bbox[:, 2] - det_bbox[:, 0]) * (det_bbox[:, 3] - det_bbox[:, 1])
+  track_size = (tr_bbox[:, 2] - tr_bbox[:, 0]) * (tr_bbox[:, 3] - tr_bbox[:, 1])
+  dist = (((tr_ct.reshape(1, -1, 2) - dets.reshape(-1, 1, 2)) ** 2).sum(axis=2))
+  invalid = ((dist > track_size.reshape(1, m)) + (dist > item_size.reshape(n, 1))
+             + (det_cls.reshape(n, 1) != tr_cls.reshape(1, m))) > 0
+  dist = dist + invalid * 1e18
+  matched = []
+  for i in range(dist.shape[0]):
+    j = dist[i].argmin()
+    if dist[i][j] < 1e16:
+      dist[:, j] = 1e18
+      matched.append((i, j))
+  return matched
+
+
+def random_frames(frames: int = 64, k: int = 100, n_det: int = 40, m: int = 128, n_trk: int = 50,
+                  seed: int = 0):
+  """Padded Detections [F,K] / TrackState [F,M] and the unpadded NumPy cases of each frame."""
+  rng = np.random.default_rng(seed)
+  dets, trks, cases = [], [], []
+  for _ in range(frames):
+    tr_ct = rng.uniform([0, 300], [1600, 600], (n_trk, 2))
+    tr_wh = rng.uniform(20, 200, (n_trk, 2))
+    tr_cls = rng.integers(0, 4, n_trk)
+    src = rng.choice(n_trk, n_det, replace=False)
+    ct = tr_ct[src] + rng.normal(0, 15, (n_det, 2))
+    wh = tr_wh[src] * rng.uniform(0.9, 1.1, (n_det, 2))
+    tracking_off = tr_ct[src] - ct + rng.normal(0, 5, (n_det, 2))
+    cls = tr_cls[src]
+    cases.append((ct, tracking_off, np.concatenate([ct - wh / 2, ct + wh / 2], 1), cls, tr_ct,
+                  np.concatenate([tr_ct - tr_wh / 2, tr_ct + tr_wh / 2], 1), tr_cls))
+    pad = lambda x, size, fill=0: np.concatenate(
+        [x, np.full((size - len(x),) + x.shape[1:], fill, x.dtype)]).astype(
+            np.float32 if x.dtype.kind == 'f' else np.int32)
+    dets.append(types.Detections(
+        score=pad(np.sort(rng.uniform(0.3, 1, n_det))[::-1], k), cls=pad(cls, k, -1),
+        center=pad(ct, k), bbox=pad(cases[-1][2], k), tracking=pad(tracking_off, k),
+        depth=pad(rng.uniform(5, 50, n_det), k), dim=np.ones((k, 3), np.float32),
+        rot_y=np.zeros(k, np.float32), velocity=np.zeros((k, 3), np.float32),
+        attribute=np.full(k, -1, np.int32), location=np.zeros((k, 3), np.float32),
+        valid=np.arange(k) < n_det))
+    state = tracking.init_state(m, (1, 1))
+    trks.append(jax.device_get(state.replace(
+        id=jnp.asarray(pad(np.arange(n_trk), m, -1)), cls=jnp.asarray(pad(tr_cls, m, -1)),
+        center=jnp.asarray(pad(tr_ct, m)), bbox=jnp.asarray(pad(cases[-1][5], m)),
+        depth=jnp.asarray(pad(rng.uniform(5, 50, n_trk), m)))))
+  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
+  return stack(dets), stack(trks), cases
+
+
+def bench_association(frames: int = 64, repeats: int = 20) -> dict:
+  dets, trks, cases = random_frames(frames)
+  dets, trks = jax.device_put((dets, trks))
+
+  def run(matcher):
+    @jax.jit
+    def fn(d, t):
+      def one(d, t):
+        c = association.pairwise_costs(d, t, 1.0, 0.0, 0.0, gate='area')
+        return matcher(c)
+      return jax.vmap(one)(d, t)
+    return fn
+
+  greedy = run(association.greedy_match)
+  rounds = run(lambda c: association.greedy_match(c, 'rounds'))
+  sequential = run(lambda c: association.greedy_match(c, 'sequential'))
+  ours = _median_ms(lambda: greedy(dets, trks), repeats)
+  rnd = _median_ms(lambda: rounds(dets, trks), repeats)
+  seq = _median_ms(lambda: sequential(dets, trks), repeats)
+  ref = _median_ms(lambda: [centertrack_step_numpy(*c) for c in cases], max(3, repeats // 4))
+  # The benchmark compares equal work: check the answers agree.
+  got = np.asarray(greedy(dets, trks))
+  for f, c in enumerate(cases):
+    want = centertrack_step_numpy(*c)
+    assert [(i, int(j)) for i, j in enumerate(got[f]) if j >= 0] == [(i, int(j)) for i, j in want]
+  return {'association_ms': ours, 'association_rounds_ms': rnd, 'association_sequential_ms': seq,
+          'association_numpy_ms': ref, 'association_speedup': ref / ours,
+          'association_frames': frames}
+
+
+def synthetic_scene(frames: int = 40, objects: int = 48, input_hw=(448, 800), seed: int = 0):
+  """A gt Scene of `objects` moving cars (one class: every pair is a candidate) in front of a
+  static camera with nuScenes CAM_FRONT-like intrinsics."""
+  rng = np.random.default_rng(seed)
+  calib = np.array([[1266.0, 0, 816, 0], [0, 1266, 491, 0], [0, 0, 1, 0]], np.float32)
+  loc0 = np.stack([rng.uniform(-20, 20, objects), rng.uniform(0, 2, objects),
+                   rng.uniform(8, 60, objects)], 1)
+  vel = np.stack([rng.normal(0, 1.5, objects), np.zeros(objects), rng.normal(0, 3, objects)], 1)
+  born = rng.integers(0, frames // 2, objects)
+  life = rng.integers(4, frames + 1, objects)
+  records = []
+  for f in range(frames):
+    loc = loc0 + vel * 0.5 * f
+    loc[:, 2] = np.maximum(loc[:, 2], 3.0)
+    center = (calib[:, :3] @ loc.T).T
+    center = center[:, :2] / center[:, 2:]
+    half = 1266.0 * np.array([2.0, 0.8]) / loc[:, 2:3]
+    boxes = types.Boxes(
+        bbox=np.concatenate([center - half, center + half], 1).astype(np.float32),
+        center=center.astype(np.float32), location=loc.astype(np.float32),
+        depth=loc[:, 2].astype(np.float32), dim=np.tile(np.float32([1.5, 1.8, 4.5]), (objects, 1)),
+        rot_y=np.zeros(objects, np.float32), alpha=np.zeros(objects, np.float32),
+        velocity=vel.astype(np.float32), velocity_mask=np.ones(objects, bool),
+        cls=np.zeros(objects, np.int32), attribute=np.full(objects, -1, np.int32),
+        track_id=np.arange(objects, dtype=np.int32), mask=(f >= born) & (f < born + life))
+    records.append(pytypes.SimpleNamespace(
+        boxes=boxes, calib=calib, cam_to_ego=np.eye(4), ego_to_global=np.eye(4),
+        timestamp=int(f * 500_000), image_size=(1600, 900)))
+  return gt_detections.gt_scene(records, input_hw)
+
+
+def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
+                num_slots: int = 128, input_hw=(448, 800)) -> dict:
+  scene = jax.device_put(synthetic_scene(frames, input_hw=input_hw))
+  if detect_fn is None:
+    detect_fn = gt_detections.detect
+    params = gt_detections.Noise.create(center_px=2.0, drop=0.05, fp=1.0)
+  cfg = tracking.TrackConfig.from_config({}, num_slots=num_slots, max_age=2)
+  scan = _median_ms(lambda: tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
+  loop = _median_ms(lambda: tracking.track_scene_loop(detect_fn, params, scene, cfg),
+                    max(2, repeats // 2))
+  out = {'track_scene_ms': scan, 'track_loop_ms': loop, 'track_scene_speedup': loop / scan,
+         'track_ms_per_frame': scan / frames, 'track_frames': frames,
+         'track_input_hw': list(input_hw)}
+  if detect_fn is not gt_detections.detect:
+    state = tracking.init_state(num_slots, input_hw)
+    pre_hm = jnp.zeros(tuple(input_hw) + (1,), jnp.float32)
+    det_all = jax.jit(jax.vmap(lambda f, e: detect_fn(params, f, pre_hm, state.pre_image, e)))
+    det_ms = _median_ms(lambda: det_all(scene.frames, scene.extra), repeats)
+    out.update(detect_ms_per_frame=det_ms / frames, detect_share=det_ms / scan)
+  return out
+
+
+def bench_track(frames: int = 64, scene_frames: int = 40, repeats: int = 20, detect_fn=None,
+                params=None) -> dict:
+  """All figures of `cftrack bench track` (see the module docstring)."""
+  out = {'device': jax.devices()[0].platform}
+  out.update(bench_association(frames, repeats))
+  out.update(bench_scene(scene_frames, max(3, repeats // 4), detect_fn, params))
+  return out
+
+
+def main(argv=None) -> int:
+  import argparse  # pylint: disable=g-import-not-at-top
+  p = argparse.ArgumentParser(description='Benchmark the association and the scene scan.')
+  p.add_argument('--json', default='')
+  p.add_argument('--repeats', type=int, default=20)
+  args = p.parse_args(argv)
+  figures = bench_track(repeats=args.repeats)
+  text = json.dumps(figures, indent=1)
+  print(text)
+  if args.json:
+    with open(args.json, 'w') as f:
+      f.write(text)
+  return 0
+
+
+if __name__ == '__main__':
+  raise SystemExit(main())

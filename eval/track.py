@@ -1,0 +1,287 @@
+"""`cftrack track`: the scanned tracker over every scene of a split, exported for the devkit.
+
+    cftrack track (--checkpoint W | --detections gt) [--noise k=v,...] --dataroot D --version V
+                  --split S --out R [--config configs/X.py] [--config.key=value ...]
+
+Scenes are batched: every (scene, camera) sequence of the split is padded to the split's longest
+length T, the scenes are stacked [S, C, T] in groups of `--scenes-per-batch` (the last group is
+padded with invalid copies), and each group is ONE call of the jitted, vmapped
+`tracking.track_scenes` (one compilation for the whole split). Writes
+
+  R/tracking_results.json   nuScenes tracking submission (7 classes, ids unique per scene)
+  R/detection_results.json  nuScenes detection submission (10 classes, the per-frame detections)
+  R/timing.json             ms/frame: network, fusion, association (+ decode and state update),
+                            host I/O, and the compile time
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from flax import traverse_util
+
+from cftrack_jax import export
+from cftrack_jax import gt_detections
+from cftrack_jax import inference
+from cftrack_jax import tracking
+from cftrack_jax import types
+from cftrack_jax.data import cache
+from cftrack_jax.data import pipeline
+from cftrack_jax.model import fusion
+from train import checkpoint as ckpt_lib
+from train import config_util
+
+
+class TrackError(ValueError):
+  """Bad arguments or inputs for `cftrack track` (the message says which)."""
+
+
+# ----------------------------------------------------------------------------- inputs
+def run_config(checkpoint: str | None, config_path: str | None, overrides, dataroot: str,
+               version: str) -> ml_collections.ConfigDict:
+  """The checkpoint's resolved config (W/config.json), else the config file, + overrides."""
+  if checkpoint:
+    path = pathlib.Path(checkpoint) / 'config.json'
+    if not path.exists():
+      raise TrackError(f'--checkpoint {checkpoint}: no config.json (is it a cftrack train '
+                       'workdir?)')
+    cfg = ml_collections.ConfigDict(json.loads(path.read_text()))
+  else:
+    cfg = config_util.load_config(config_path or 'configs/synthetic_small.py')
+  cfg = config_util.apply_overrides(cfg, list(overrides))
+  cfg.dataroot, cfg.version = dataroot, version
+  return cfg
+
+
+def load_variables(workdir: str) -> dict:
+  """{'params', 'batch_stats'} of a training run's latest checkpoint."""
+  flat, _ = ckpt_lib.read_arrays(workdir, ('params', 'batch_stats'))
+  return traverse_util.unflatten_dict({tuple(k.split('/')): v for k, v in flat.items()})
+
+
+def group_scenes(seqs: list[pipeline.SequenceData], cameras) -> list[list[pipeline.SequenceData]]:
+  """Sequences grouped per scene, cameras in `cameras` order (every scene must have them all)."""
+  by_scene: dict[str, dict[str, pipeline.SequenceData]] = {}
+  for s in seqs:
+    by_scene.setdefault(s.scene_name, {})[s.camera] = s
+  groups = []
+  for name, cams in sorted(by_scene.items()):
+    missing = [c for c in cameras if c not in cams]
+    if missing:
+      raise TrackError(f'scene {name} has no {missing} sequence in the data')
+    groups.append([cams[c] for c in cameras])
+  return groups
+
+
+def gt_extra(seq: pipeline.SequenceData, index_base: int) -> gt_detections.GTInput:
+  """The gt detector's per-frame inputs [T,...] of one sequence."""
+  t = seq.frames.valid.shape[0]
+  frames = [jax.tree.map(lambda x, f=f: np.asarray(x[f]), seq.boxes) for f in range(t)]
+  seen = gt_detections.last_seen(frames)
+  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
+  return gt_detections.GTInput(boxes=seq.boxes, pre_boxes=stack(seen),
+                               index=np.arange(index_base, index_base + t, dtype=np.int32))
+
+
+def scene_batch(groups, with_gt: bool, pad_to: int) -> tracking.Scene:
+  """tracking.Scene with leaves [S,C,T,...] of up to pad_to scenes (invalid copies pad it)."""
+  rows = []
+  for g_idx, group in enumerate(groups + [groups[-1]] * (pad_to - len(groups))):
+    pad = g_idx >= len(groups)
+    cams = []
+    for c, seq in enumerate(group):
+      frames = seq.frames.replace(valid=np.zeros_like(seq.frames.valid)) if pad else seq.frames
+      t = frames.valid.shape[0]
+      extra = gt_extra(seq, (g_idx * len(group) + c) * t) if with_gt else None
+      cams.append(tracking.Scene(frames=frames, extra=extra,
+                                 id_base=tracking.camera_id_base(c)))
+    rows.append(jax.tree.map(lambda *a: np.stack(a), *cams))
+  return jax.tree.map(lambda *a: np.stack(a), *rows)
+
+
+# ----------------------------------------------------------------------------- tracking
+def load_split(cfg, split: str, source=None) -> list[pipeline.SequenceData]:
+  """Every (scene, camera) sequence of `split`, from the cache (converted if needed)."""
+  source = source or cache.ensure_cache(cfg, progress=False)
+  seqs = pipeline.load_sequences(source, cfg.version, split, tuple(cfg.data.cameras), cfg)
+  if not seqs:
+    raise TrackError(f'split {split!r} selects no scene of {cfg.dataroot} ({cfg.version})')
+  return seqs
+
+
+def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bool = False,
+                extras=None, track_cfg=None):
+  """Runs the tracker over all sequences, `scenes_per_batch` scenes per jitted call.
+
+  Args:
+    extras: per scene batch, a pytree with leaves [S,C,T,...] handed to detect_fn (e.g.
+      recorded Detections to replay); with_gt: build the ground-truth detector's inputs.
+    track_cfg: a tracking.TrackConfig (default: from cfg.track).
+  Returns:
+    ([(scene groups, FrameOutput [S,C,T,M], Detections [S,C,T,K])], {'compile_s', 'track_s'}).
+  """
+  groups = group_scenes(seqs, tuple(cfg.data.cameras))
+  track_cfg = track_cfg or tracking.TrackConfig.from_config(cfg.track)
+  scenes_per_batch = max(1, min(scenes_per_batch, len(groups)))
+  results, compile_s, run_s = [], 0.0, 0.0
+  compiled = None
+  for b, start in enumerate(range(0, len(groups), scenes_per_batch)):
+    chunk = groups[start:start + scenes_per_batch]
+    scenes = scene_batch(chunk, with_gt, scenes_per_batch)
+    if extras is not None:
+      scenes = scenes.replace(extra=extras[b])
+    t0 = time.perf_counter()
+    if compiled is None:  # one compilation for the whole split (all batches share one shape)
+      compiled = tracking.track_scenes_jit.lower(
+          detect_fn, params, scenes, track_cfg, return_detections=True).compile()
+      compile_s = time.perf_counter() - t0
+      t0 = time.perf_counter()
+    _, (out, dets) = compiled(params, scenes, track_cfg)
+    out, dets = jax.device_get((out, dets))
+    run_s += time.perf_counter() - t0
+    results.append((chunk, out, dets))
+  return results, dict(compile_s=compile_s, track_s=run_s)
+
+
+def network_share(cfg, variables, seqs, reps: int = 1) -> dict:
+  """ms/frame of the network forward (incl. fusion) and of the fusion alone, on the split's
+  first sequence's frames batched (the same shapes the scan runs per frame)."""
+  frames = jax.tree.map(jnp.asarray, seqs[0].frames)
+  pre_hm = inference.zero_pre_hm(frames)
+  forward = inference.forward_only(cfg)
+  out = jax.block_until_ready(forward(variables, frames, pre_hm))
+  t0 = time.perf_counter()
+  for _ in range(reps):
+    out = jax.block_until_ready(forward(variables, frames, pre_hm))
+  net_ms = (time.perf_counter() - t0) / reps / frames.valid.shape[0] * 1e3
+  primary = {k: v for k, v in out.items() if k != 'pc_hm'}
+  fuse = jax.jit(lambda p, c, t, o: fusion.fusion_pc_hm(p, c, t, cfg, outputs=o))
+  args = (frames.pc_dep, frames.calib, frames.trans_output, primary)
+  jax.block_until_ready(fuse(*args))
+  t0 = time.perf_counter()
+  for _ in range(reps):
+    jax.block_until_ready(fuse(*args))
+  fusion_ms = (time.perf_counter() - t0) / reps / frames.valid.shape[0] * 1e3
+  return dict(network_ms_per_frame=net_ms, fusion_ms_per_frame=fusion_ms)
+
+
+def _as_frame_output(dets: types.Detections) -> tracking.FrameOutput:
+  """Detections [T,K] as a FrameOutput (track id 0), the record export.sequence_boxes reads."""
+  zeros = np.zeros_like(dets.cls)
+  return tracking.FrameOutput(
+      id=zeros, score=dets.score, cls=dets.cls, location=dets.location, dim=dets.dim,
+      rot_y=dets.rot_y, velocity=dets.velocity, attribute=dets.attribute, center=dets.center,
+      bbox=dets.bbox, age=zeros, valid=dets.valid)
+
+
+def save_detections(path, batches) -> None:
+  """Writes the recorded Detections of each scene batch ([S,C,T,K] leaves) to one .npz."""
+  arrays = {f'{b}/{f.name}': np.asarray(getattr(dets, f.name))
+            for b, dets in enumerate(batches) for f in dataclasses.fields(types.Detections)}
+  np.savez_compressed(path, **arrays)
+
+
+def load_detections(path) -> list[types.Detections]:
+  """The inverse of save_detections."""
+  with np.load(path) as z:
+    by_batch: dict[int, dict] = {}
+    for key in z.files:
+      b, name = key.split('/', 1)
+      by_batch.setdefault(int(b), {})[name] = z[key]
+  return [types.Detections(**by_batch[b]) for b in sorted(by_batch)]
+
+
+def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> None:
+  """Exports the tracked split: R/tracking_results.json (the tracks) and
+  R/detection_results.json (every frame's detections), every sample of the split present."""
+  all_tokens = dict.fromkeys(tok for s in seqs for tok in s.sample_tokens)
+  per_kind = {k: [] for k in kinds}
+  for groups, out, dets in results:
+    for s, group in enumerate(groups):
+      for c, seq in enumerate(group):
+        pick = lambda x, s=s, c=c: x[s, c]
+        tokens = seq.sample_tokens + [None] * (seq.frames.valid.shape[0] - seq.num_frames)
+        f = seq.frames
+        sources = {'tracking': jax.tree.map(pick, out),
+                   'detection': _as_frame_output(jax.tree.map(pick, dets))}
+        for kind in kinds:
+          per_kind[kind].append(export.sequence_boxes(
+              sources[kind], f.cam_to_ego, f.ego_to_global, tokens, kind))
+  for kind in kinds:
+    export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json',
+                         export.results_dict(per_kind[kind], all_tokens, kind))
+
+
+def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = None,
+          noise: str = '', split: str = 'mini_val', scenes_per_batch: int = 4,
+          source=None) -> dict:
+  """Tracks `split`, writes results, recorded detections and timing into out_dir.
+
+  Returns timing.json's content.
+  """
+  if (checkpoint is None) == (detections is None):
+    raise TrackError('give exactly one of --checkpoint W and --detections gt')
+  if detections not in (None, 'gt'):
+    raise TrackError(f'--detections {detections!r}: only "gt" (perturbed ground truth) is '
+                     'supported; a detections file is not')
+  out_dir = pathlib.Path(out_dir)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  t0 = time.perf_counter()
+  seqs = load_split(cfg, split, source)
+  load_s = time.perf_counter() - t0
+  if checkpoint:
+    variables = load_variables(checkpoint)
+    detect_fn = inference.make_detect_fn(cfg)
+  else:
+    variables = gt_detections.Noise.parse(noise)
+    detect_fn = gt_detections.detect
+  results, timing = track_split(cfg, seqs, detect_fn, variables, scenes_per_batch,
+                                with_gt=checkpoint is None)
+  t0 = time.perf_counter()
+  write_results(results, seqs, out_dir)
+  save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
+  (out_dir / 'run.json').write_text(json.dumps(dict(
+      config=cfg.to_dict(), checkpoint=checkpoint, detections=detections, noise=noise,
+      split=split, scenes_per_batch=scenes_per_batch,
+      scenes=sorted({s.scene_name for s in seqs})), indent=1, default=list) + '\n')
+  io_s = load_s + time.perf_counter() - t0
+  num_frames = sum(s.num_frames for s in seqs)
+  per_frame = lambda sec: sec / max(num_frames, 1) * 1e3
+  timing = dict(
+      frames=num_frames, sequences=len(seqs),
+      padded_frames=sum(int(np.prod(o.valid.shape[:3])) for _, o, _ in results),
+      compile_s=timing['compile_s'], track_ms_per_frame=per_frame(timing['track_s']),
+      host_io_ms_per_frame=per_frame(io_s), device=str(jax.devices()[0]))
+  if checkpoint:
+    timing.update(network_share(cfg, variables, seqs))
+    timing['association_ms_per_frame'] = max(
+        timing['track_ms_per_frame'] - timing['network_ms_per_frame'], 0.0)
+  else:
+    timing.update(network_ms_per_frame=0.0, fusion_ms_per_frame=0.0,
+                  association_ms_per_frame=timing['track_ms_per_frame'])
+  (out_dir / 'timing.json').write_text(json.dumps(timing, indent=1) + '\n')
+  return timing
+
+
+def run(args: argparse.Namespace) -> int:
+  """`cftrack track` (flags in cftrack_jax/cli.py)."""
+  try:
+    cfg = run_config(args.checkpoint, args.config, args.overrides, args.dataroot, args.version)
+    timing = track(cfg, args.out, args.checkpoint, args.detections, args.noise, args.split,
+                   args.scenes_per_batch)
+  except (TrackError, config_util.ConfigError, ckpt_lib.CheckpointError, ValueError) as e:
+    print(f'cftrack track: error: {e}', file=sys.stderr)
+    return 2
+  print(json.dumps(timing, indent=1))
+  print(f'cftrack track: wrote {args.out}/tracking_results.json, detection_results.json, '
+        'timing.json')
+  return 0
