@@ -54,6 +54,7 @@ from eval import validate
 from eval.validate import ResultsError
 
 TRACKING_CONFIG = 'tracking_nips_2019'
+PARALLEL_MIN_SCENES = 20   # processes=None: sequential below this many scenes (mini splits)
 DETECTION_CONFIG = 'detection_cvpr_2019'
 RESULT_FILES = {'tracking': 'tracking_results.json', 'detection': 'detection_results.json'}
 TRACKING_KEYS = ('amota', 'amotp', 'mota', 'motp', 'motar', 'recall', 'ids', 'frag')
@@ -96,7 +97,8 @@ def evaluate(results_dir: str | os.PathLike, dataroot: str | os.PathLike, versio
       DATAROOT/VERSION/splits.json.
     out_dir: where metrics.json, summary.md, plots/ and devkit/ go (default results_dir).
     processes: worker processes for the seven tracking classes; None = one per class up to
-      the CPU count; 1 = the devkit's sequential TrackingEval.evaluate.
+      the CPU count on splits of PARALLEL_MIN_SCENES scenes or more, else 1; 1 = the devkit's
+      sequential TrackingEval.evaluate.
     nusc: an already loaded NuScenes of (dataroot, version), to save loading it again.
     render: write the devkit's plots (PDF) under out_dir/plots/.
     verbose: let the devkit print its progress and tables.
@@ -162,8 +164,9 @@ def evaluate_tracking(result_path: str | os.PathLike, nusc: NuScenes, split: str
   with _hand_over(nusc):
     ev = TrackingEval(cfg, str(result_path), split, str(devkit_dir), nusc.version,
                       nusc.dataroot, verbose=verbose)
-  if processes is None:
-    processes = min(len(cfg.class_names), os.cpu_count() or 1)
+  if processes is None:  # processes pay off on large splits only (start-up costs ~1 s each)
+    small = len(ev.tracks_gt) < PARALLEL_MIN_SCENES  # tracks_gt: {scene: ...}
+    processes = 1 if small else min(len(cfg.class_names), os.cpu_count() or 1)
   if processes <= 1:
     metrics, md_list = ev.evaluate()
   else:

@@ -1,0 +1,90 @@
+"""`cftrack demo` (`make demo`): the whole method end to end on a fresh machine, nothing downloaded.
+
+    synthetic nuScenes world (cftrack synth)          -> WORKDIR/data
+    train configs/synthetic_small.py, time-bounded    -> WORKDIR/train   (loss curve PNG)
+    track the held-out mini_val scenes                 -> WORKDIR/results (nuScenes JSON)
+    evaluate with the devkit (TrackingEval, DetectionEval) and the association ablation
+    draw one scene (camera + bird's-eye view)          -> WORKDIR/pictures
+
+With --dataroot the same steps run on real nuScenes (--version v1.0-trainval / v1.0-mini).
+Every step is resumable: rerunning the demo reuses the finished data, cache and checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+from nuscenes.nuscenes import NuScenes
+
+from cftrack_jax import viz
+from cftrack_jax.data import synth
+from eval import ablation
+from eval import evaluate
+from eval import track as track_lib
+from train import cftrack_task
+from train import config_util
+from train import trainer
+
+SYNTH_SCENES = 10
+SYNTH_SAMPLES = 20
+
+
+def demo(workdir: str | pathlib.Path, minutes: float = 8.0, dataroot: str | None = None,
+         version: str = 'v1.0-mini', total_steps: int = 400, synth_kw: dict | None = None,
+         overrides: tuple[str, ...] = ()) -> dict:
+  """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}."""
+  t_start = time.perf_counter()
+  work = pathlib.Path(workdir)
+  data = pathlib.Path(dataroot) if dataroot else work / 'data'
+  if not dataroot and not (data / 'v1.0-mini' / 'scene.json').exists():
+    kw = dict(scenes=SYNTH_SCENES, samples_per_scene=SYNTH_SAMPLES, cameras=('CAM_FRONT',),
+              seed=0)
+    kw.update(synth_kw or {})
+    print(f'[demo] writing the synthetic world ({kw["scenes"]} scenes) to {data}')
+    synth.write_dataset(data, **kw)
+
+  cfg = config_util.load_config('configs/synthetic_small.py')
+  cfg.dataroot, cfg.version = str(data), version
+  cfg.cache_dir = str(work / 'cache')
+  cfg.total_steps = total_steps
+  cfg.train.max_minutes = minutes
+  cfg = config_util.apply_overrides(cfg, list(overrides))
+  print(f'[demo] training {cfg.total_steps} steps of configs/synthetic_small.py '
+        f'(at most {minutes:g} minutes) in {work / "train"}')
+  trainer.train(cfg, work / 'train', cftrack_task.make_task(cfg))
+
+  results = work / 'results'
+  split = cfg.data.val_split
+  print(f'[demo] tracking {split} -> {results}')
+  run_cfg = track_lib.run_config(str(work / 'train'), None, (), str(data), version)
+  timing = track_lib.track(run_cfg, results, checkpoint=str(work / 'train'), split=split)
+  metrics = evaluate.evaluate(results, data, version, split, out_dir=results)
+  print((results / 'summary.md').read_text())
+
+  print('[demo] association ablation on the same network outputs')
+  table = ablation.ablation_from_results(results, data, version, split)
+  metrics['ablation'] = table
+  (results / 'metrics.json').write_text(json.dumps(metrics, indent=1) + '\n')
+  print(ablation.format_table(table))
+
+  scene = json.loads((results / 'run.json').read_text())['scenes'][0]
+  nusc = NuScenes(version, str(data), verbose=False)
+  pictures = viz.render_scene(nusc, results / 'tracking_results.json', scene,
+                              work / 'pictures', fmt='gif')
+  out = dict(metrics=metrics, ablation=table, timing=timing,
+             paths=dict(workdir=str(work), results=str(results),
+                        loss_curve=str(work / 'train' / 'loss_curve.png'),
+                        pictures=str(work / 'pictures'), video=str(pictures.get('video'))),
+             minutes=(time.perf_counter() - t_start) / 60)
+  (work / 'demo.json').write_text(json.dumps(out, indent=1, default=str) + '\n')
+  return out
+
+
+def run(args: argparse.Namespace) -> int:
+  out = demo(args.workdir, args.minutes, args.dataroot, args.version)
+  print(f'[demo] done in {out["minutes"]:.1f} min. Everything is under {out["paths"]["workdir"]}:'
+        f' results/ (metrics.json, summary.md), train/ (loss_curve.png), pictures/')
+  return 0
