@@ -218,7 +218,8 @@ def draw_gaussians(shape, centers, radii, peaks, mask):
     shape: (H, W) of the map. centers: [O,2] integer-valued (x, y). radii: [O] integer-valued
     radius r (sigma = (2r+1)/6, support clipped to the (2r+1)^2 square). peaks: [O] peak value.
     mask: [O] bool.
-  Returns: [O,H,W] per-object maps; take `.max(0)` (or a per-class max) to merge.
+  Returns: [O,H,W] per-object maps; take `.max(0)` (or a per-class max) to merge, or use
+  splat_gaussians, which gives the merged map at the cost of the Gaussians' support only.
   """
   h, w = shape
   xp = _xp(centers, radii, peaks)
@@ -233,6 +234,83 @@ def draw_gaussians(shape, centers, radii, peaks, mask):
   g = xp.where(g < np.finfo(np.float32).eps, 0.0, g)  # CenterNet zeroes h < eps * max (max = 1)
   inside = (xp.abs(dx) <= r) & (xp.abs(dy) <= r)
   return xp.where(inside & mask[:, None, None], g * peaks[:, None, None], 0.0)
+
+
+def splat_gaussians(shape, centers, radii, peaks, mask, channel=None, num_channels: int = 1,
+                    tile: int = 16, page: int | None = None):
+  """The per-channel max-merge of draw_gaussians, evaluated only on the Gaussians' support.
+
+  Object o is non-zero only on the (2r+1)^2 square around its centre, so only that square,
+  clipped to the map, is evaluated: it is cut into tile x tile windows, the windows of all
+  objects are numbered one after the other (a cumsum of their counts), and they are drawn
+  `page` windows at a time, each page scatter-maxed into the map (exact and order-free). A
+  window that would stick out of the map is shifted back inside, and its pixels outside the
+  object's square write 0 (a no-op for the max). A lax.while_loop runs as many pages as the
+  objects need, so any number and size of objects is drawn exactly, at a cost proportional to
+  the drawn area (usually one page) rather than to O x H x W. Every pixel is computed by the
+  float32 expression of draw_gaussians, so for peaks >= 0 the result is bit-identical to
+
+    max(0, max over {o : mask[o] and channel[o] == c} of draw_gaussians(...)[o])   for each c.
+
+  Args:
+    shape: (H, W) static. centers: [O,2] integer-valued (x, y), anywhere (also off the map).
+    radii: [O] integer-valued r >= 0. peaks: [O] >= 0. mask: [O] bool.
+    channel: [O] int channel of each object, None for all on channel 0 (objects with a channel
+      outside [0, num_channels) are dropped, as by a one-hot). num_channels: C, static.
+    tile: window side, static (clipped to the map). page: windows per step, static (default:
+      twice the map area, in windows).
+  Returns: [H,W,C] f32.
+  """
+  h, w = shape
+  radii = jnp.asarray(radii, jnp.float32)
+  if radii.shape[0] == 0:
+    return jnp.zeros((h, w, num_channels), jnp.float32)
+  tile = min(tile, h, w)
+  page = page or max(1, -(-2 * h * w // (tile * tile)))
+  centers = jnp.asarray(centers, jnp.float32)
+  peaks, mask = jnp.asarray(peaks, jnp.float32), jnp.asarray(mask, bool)
+  channel = jnp.zeros(radii.shape, jnp.int32) if channel is None else jnp.asarray(channel)
+  ci, ri = centers.astype(jnp.int32), radii.astype(jnp.int32)
+  lo = jnp.maximum(ci - ri[:, None], 0)                                    # [O,2] (x, y)
+  hi = jnp.minimum(ci + ri[:, None], jnp.array([w - 1, h - 1], jnp.int32))
+  counts = jnp.maximum(hi - lo + 1, 0)
+  k = -(-counts // tile)                                                   # windows per axis
+  n = jnp.where(mask, k[:, 0] * k[:, 1], 0)
+  ends = jnp.cumsum(n)
+  sigma = (2 * radii + 1) / 6
+  two_s2 = 2 * sigma * sigma
+  eps = np.finfo(np.float32).eps
+  offs = jnp.arange(tile, dtype=jnp.int32)
+
+  def draw_page(q, acc):
+    p = q * page + jnp.arange(page, dtype=jnp.int32)                      # [P] window ids
+    o = jnp.minimum(jnp.searchsorted(ends, p, side='right'), radii.shape[0] - 1)
+    local = p - (ends[o] - n[o])
+    kx = jnp.maximum(k[o, 0], 1)
+    start = lo[o] + jnp.stack([local % kx, local // kx], -1) * tile        # [P,2]
+    start = jnp.minimum(start, jnp.array([w - tile, h - tile], jnp.int32))
+    xs = start[:, 0, None] + offs                                          # [P,T]
+    ys = start[:, 1, None] + offs
+    dx = xs.astype(jnp.float32) - centers[o, 0, None]
+    dy = ys.astype(jnp.float32) - centers[o, 1, None]
+    g = jnp.exp(-(dx[:, None, :] * dx[:, None, :] + dy[:, :, None] * dy[:, :, None])
+                / two_s2[o, None, None])
+    g = jnp.where(g < eps, 0.0, g)  # as draw_gaussians
+    inx = (xs >= lo[o, 0, None]) & (xs <= hi[o, 0, None])
+    iny = (ys >= lo[o, 1, None]) & (ys <= hi[o, 1, None])
+    inside = inx[:, None, :] & iny[:, :, None] & (p < ends[-1])[:, None, None]
+    vals = jnp.where(inside, g * peaks[o, None, None], 0.0)
+    idx = jnp.stack([start[:, 1], start[:, 0], channel[o]], -1)
+    dn = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(2,),
+                                         scatter_dims_to_operand_dims=(0, 1, 2))
+    return jax.lax.scatter_max(acc, idx, vals, dn, indices_are_sorted=False, unique_indices=False,
+                               mode='drop')
+
+  n_pages = -(-ends[-1] // page)
+  acc = jnp.zeros((h, w, num_channels), jnp.float32)
+  _, acc = jax.lax.while_loop(lambda s: s[0] < n_pages, lambda s: (s[0] + 1, draw_page(*s)),
+                              (jnp.int32(0), acc))
+  return acc
 
 
 def camera_boxes_to_global(location, dim, rot_y, velocity, cam_to_ego, ego_to_global):

@@ -303,3 +303,71 @@ def test_bad_inputs_raise_clear_errors():
   cfg.data.input_w = 226
   with pytest.raises(ValueError, match='multiples of down_ratio'):
     T.make_train_inputs(None, jax.random.key(0), cfg)
+
+
+# ----------------------------------------------------------------------------- windowed rendering
+def hard_gaussians(rng, hw, n=24, num_channels=3):
+  """Objects that stress the windowed renderer: huge radii, centres on and beyond the borders,
+  a stack of overlapping objects on one channel, masked objects and zero peaks."""
+  h, w = hw
+  centers = np.stack([rng.integers(-10, w + 10, n), rng.integers(-10, h + 10, n)], -1)
+  radii = rng.choice([0, 1, 2, 5, 12, 30, 60], n)
+  fixed = [((0, 0), 60), ((w - 1, h - 1), 3), ((-5, h // 2), 4), ((w + 4, h // 2), 4),
+           ((w // 2, -3), 7), ((w // 2, h // 2), 100)]
+  fixed += [((w // 3, h // 3), r) for r in (0, 1, 3, 6, 9, 15)]  # overlapping, same channel
+  for i, (c, r) in enumerate(fixed):
+    centers[i], radii[i] = c, r
+  channel = rng.integers(0, num_channels, n)
+  channel[6:12] = 1
+  mask = rng.random(n) < 0.85
+  mask[:12] = True
+  peaks = rng.choice([1.0, 1.0, 0.5, 0.0], n)
+  return (centers.astype(np.float32), radii.astype(np.float32), peaks.astype(np.float32), mask,
+          channel.astype(np.int32))
+
+
+def np_splat(hw, centers, radii, peaks, mask, channel, num_channels):
+  hm = np.zeros((num_channels,) + tuple(hw))
+  for c, r, k, m, ch in zip(centers, radii, peaks, mask, channel):
+    if m:
+      np_draw_gaussian(hm[ch], c.astype(np.int32), int(r), k)
+  return hm.transpose(1, 2, 0)
+
+
+@pytest.mark.parametrize('tile,page', [(16, None), (8, 3)])
+def test_splat_gaussians_is_exact_on_hard_cases(tile, page):
+  """Bit-identical to the full-map draw_gaussians, and to CenterNet's loop, across pages."""
+  hw, num_channels = (40, 72), 3
+  rng = np.random.default_rng(9)
+  # Two examples with very different numbers of windows: vmap runs the page loop for both.
+  a = hard_gaussians(rng, hw)
+  b = list(hard_gaussians(rng, hw))
+  b[3] = b[3] & (np.arange(len(b[3])) % 4 == 0)
+  batch = [np.stack(x) for x in zip(a, b)]
+
+  def full_map(centers, radii, peaks, mask, channel):
+    g = geometry.draw_gaussians(hw, centers, radii, peaks, mask)
+    on = jax.nn.one_hot(channel, num_channels, dtype=bool)  # [O,C]
+    return jnp.maximum(jnp.where(on[:, None, None, :], g[..., None], 0.0).max(0), 0.0)
+
+  splat = lambda *x: geometry.splat_gaussians(hw, *x[:4], x[4], num_channels, tile, page)
+  got = jax.jit(jax.vmap(splat))(*batch)
+  want = jax.jit(jax.vmap(full_map))(*batch)
+  assert got.shape == (2,) + hw + (num_channels,)
+  np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+  for i, ex in enumerate((a, b)):
+    np.testing.assert_allclose(np.asarray(got[i]), np_splat(hw, *ex, num_channels), atol=1e-6)
+  assert float(got[0].max()) == 1.0 and (np.asarray(got[0]) > 0).mean() > 0.5
+
+
+def test_splat_gaussians_on_a_map_smaller_than_a_tile():
+  hw = (5, 6)
+  centers = np.array([[2, 2], [5, 0], [-1, 4], [9, 9]], np.float32)
+  radii = np.array([1, 3, 2, 1], np.float32)
+  ones, mask, ch = np.ones(4, np.float32), np.ones(4, bool), np.zeros(4, np.int32)
+  got = geometry.splat_gaussians(hw, centers, radii, ones, mask)
+  np.testing.assert_allclose(np.asarray(got), np_splat(hw, centers, radii, ones, mask, ch, 1),
+                             atol=1e-6)
+  empty = geometry.splat_gaussians(hw, np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
+                                   np.zeros(0, np.float32), np.zeros(0, bool))
+  assert empty.shape == hw + (1,) and not np.asarray(empty).any()

@@ -16,8 +16,11 @@ with probability lost_disturb, and a false positive near the undisturbed centre 
 probability fp_disturb. The returned `pre_centers` (output-map pixels) are what the tracking
 target points to: the jittered centre for a lost object, the undisturbed one otherwise.
 
-Everything is fixed-shape and vectorised over the objects (no Python loops), so it runs under
-`jit` and `vmap`; `make_train_inputs` is the batched entry point used by the training step.
+Both heatmaps are drawn by geometry.splat_gaussians, which evaluates each Gaussian only on its
+(2r+1)^2 support (bit-identical to a full-map max-merge of geometry.draw_gaussians, at a small
+fraction of its cost at 448 x 800). Everything is fixed-shape and vectorised over the objects
+(no Python loops), so it runs under `jit` and `vmap`; `make_train_inputs` is the batched entry
+point used by the training step.
 """
 
 from __future__ import annotations
@@ -36,8 +39,6 @@ _ATT_RANGE = np.array([types.ATTRIBUTE_RANGE[c] for c in types.DETECTION_CLASSES
 _NUM_ATTRIBUTES = len(types.ATTRIBUTES)
 # CenterTrack's hard-coded jitter of a false-positive peak, relative to (w, h).
 _FP_JITTER = 0.05
-# Objects drawn per step when merging Gaussians (bounds the memory, see merge_gaussians).
-_CHUNK = 8
 
 
 def map_boxes(bbox, trans, hw):
@@ -86,33 +87,6 @@ def _centre(bbox):
   return jnp.stack([(bbox[:, 0] + bbox[:, 2]) / 2, (bbox[:, 1] + bbox[:, 3]) / 2], -1)
 
 
-def merge_gaussians(shape, centers, radii, peaks, channels, chunk: int = _CHUNK):
-  """Max-merged Gaussians of O objects on a [H,W,C] map, object o drawn on channels[o] > 0.
-
-  geometry.draw_gaussians draws [O,H,W] at once; at input resolution (O = 2 x 128 objects on
-  448 x 800) that is ~370 MB per image, so the objects are merged `chunk` at a time by a
-  lax.scan with a running maximum, bounding the memory to chunk x H x W x C.
-
-  Args:
-    shape: (H, W). centers: [O,2] integer-valued (x, y). radii, peaks: [O].
-    channels: [O,C] 0/1 (a one-hot class, or ones for a single-channel map).
-  Returns: [H,W,C] f32.
-  """
-  o, c = channels.shape
-  n = -(-o // chunk)
-  padded = lambda x: jnp.pad(x, [(0, n * chunk - o)] + [(0, 0)] * (x.ndim - 1)).reshape(
-      (n, chunk) + x.shape[1:])
-
-  def merge(acc, xs):
-    ctr, rad, peak, chan = xs
-    g = geometry.draw_gaussians(shape, ctr, rad, peak, chan.max(-1) > 0)
-    return jnp.maximum(acc, jnp.max(g[..., None] * chan[:, None, None, :], axis=0)), None
-
-  acc0 = jnp.zeros(tuple(shape) + (c,), jnp.float32)
-  acc, _ = jax.lax.scan(merge, acc0, tuple(map(padded, (centers, radii, peaks, channels))))
-  return acc
-
-
 def pre_box_valid(pre_boxes: types.Boxes, trans_input, input_hw):
   """[O] bool: the previous-frame objects that render_pre_hm draws (non-degenerate in input)."""
   _, valid = map_boxes(pre_boxes.bbox, trans_input, input_hw)
@@ -147,9 +121,9 @@ def render_pre_hm(pre_boxes: types.Boxes, trans_input, input_hw, rng, hm_disturb
   fp = (jax.random.uniform(k_fp, (o,)) < fp_disturb) & valid
   ct_fp = ct0 + jax.random.normal(k_fpjit, (o, 2)) * _FP_JITTER * wh
   centers = jnp.trunc(jnp.concatenate([ct, ct_fp], 0))  # astype(int32): toward zero
-  pre_hm = merge_gaussians(
+  pre_hm = geometry.splat_gaussians(
       input_hw, centers, jnp.concatenate([radius, radius]), jnp.concatenate([conf, conf]),
-      jnp.concatenate([valid, fp])[:, None].astype(jnp.float32))
+      jnp.concatenate([valid, fp]))
   pre_centers = jnp.where(lost[:, None], ct, ct0) / down_ratio
   return pre_hm, jnp.where(valid[:, None], pre_centers, 0.0)
 
@@ -191,8 +165,8 @@ def build_targets(boxes: types.Boxes, pre_boxes: types.Boxes, pre_centers, trans
   radius = _radius(bbox)
   cls = jnp.where(valid, boxes.cls, 0)
 
-  onehot = jax.nn.one_hot(cls, num_classes, dtype=jnp.float32) * vf[:, None]
-  hm = merge_gaussians(output_hw, ct_int, radius, jnp.ones_like(radius), onehot)
+  hm = geometry.splat_gaussians(output_hw, ct_int, radius, jnp.ones_like(radius), valid, cls,
+                                num_classes)
 
   ind = jnp.where(valid, ct_int[:, 1] * wo + ct_int[:, 0], 0).astype(jnp.int32)
   keep = lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0)
