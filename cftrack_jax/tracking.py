@@ -143,14 +143,13 @@ def init_state(num_slots: int, image_hw, id_base=0) -> types.TrackState:
 
 
 # ----------------------------------------------------------------------------- pre_hm
-def render_pre_hm(state: types.TrackState, trans_input, input_hw, pre_thresh: float,
-                  chunk: int = 16) -> jax.Array:
+def render_pre_hm(state: types.TrackState, trans_input, input_hw,
+                  pre_thresh: float) -> jax.Array:
   """CenterTrack's previous-detection heatmap at input resolution: [H,W,1] f32.
 
   Tracks with id >= 0, active > 0 and score >= pre_thresh; the full-res box is mapped by
   trans_input [2,3] and clipped to the input image; radius = int(gaussian_radius(ceil h,
-  ceil w)) at the integer box centre, peak 1. Objects are drawn `chunk` at a time (memory
-  chunk x H x W) and max-merged.
+  ceil w)) at the integer box centre, peak 1; drawn in windows (geometry.splat_gaussians).
   """
   h_in, w_in = input_hw
   m = state.id.shape[0]
@@ -162,19 +161,7 @@ def render_pre_hm(state: types.TrackState, trans_input, input_hw, pre_thresh: fl
   keep = (state.id >= 0) & (state.active > 0) & (state.score >= pre_thresh) & (bh > 0) & (bw > 0)
   radius = jnp.maximum(0.0, jnp.floor(geometry.gaussian_radius(jnp.ceil(bh), jnp.ceil(bw))))
   ct = jnp.floor(jnp.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2], -1))
-  pad = (-m) % chunk
-  def padded(x, v):
-    return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], v, x.dtype)]).reshape(
-        (-1, chunk) + x.shape[1:])
-  xs = (padded(ct, 0.0), padded(radius, 0.0), padded(keep, False))
-
-  def draw(acc, x):
-    c, r, k = x
-    g = geometry.draw_gaussians((h_in, w_in), c, r, jnp.ones_like(r), k)
-    return jnp.maximum(acc, g.max(0)), None
-
-  hm, _ = jax.lax.scan(draw, jnp.zeros((h_in, w_in), jnp.float32), xs)
-  return hm[..., None]
+  return geometry.splat_gaussians((h_in, w_in), ct, radius, jnp.ones_like(radius), keep)
 
 
 # ----------------------------------------------------------------------------- update
