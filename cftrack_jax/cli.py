@@ -87,8 +87,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 def _add_demo(p: argparse.ArgumentParser) -> None:
   p.add_argument('--workdir', default='runs/demo', help='the run folder (default runs/demo)')
-  p.add_argument('--minutes', type=float, default=8.0,
-                 help='training time budget in minutes (default 8)')
+  p.add_argument('--minutes', type=float, default=9.0,
+                 help='training time budget in minutes (default 9)')
   p.add_argument('--dataroot', help='use this nuScenes dataroot instead of synthetic data')
   p.add_argument('--version', default='v1.0-mini')
 

@@ -77,7 +77,11 @@ def fusion_inputs(batch: int, k: int, seed: int = 0):
   return pcs, bbox, dep, thresh, valid
 
 
-def bench_fusion(batch: int = 16, k: int = 100, reps: int = 5, seed: int = 0) -> dict:
+def bench_fusion(batch: int = 16, k: int = 100, reps: int = 10, seed: int = 0) -> dict:
+  """Our jitted fusion (vmapped over `batch` frames) vs the reference loop, ms per frame.
+
+  Both timings are medians over `reps` runs (ours) or 3 runs (the reference, ~30 ms each).
+  """
   ref = _reference()
   pcs, bbox, dep, thresh, valid = fusion_inputs(batch, k, seed)
   paint = jax.jit(jax.vmap(functools.partial(fusion.paint_pc_hm, max_pc_dist=60.0)))
@@ -91,12 +95,14 @@ def bench_fusion(batch: int = 16, k: int = 100, reps: int = 5, seed: int = 0) ->
       ref.ref_pc_dep_to_hm(pc_hm, pc, dep[i, j], bbox[i, j], thresh[i, j], 60.0)
     return pc_hm.transpose(1, 2, 0)
 
-  t = time.perf_counter()
-  want = np.stack([reference_frame(i) for i in range(batch)])
-  ref_s = (time.perf_counter() - t) / batch
+  ref_times = []
+  for _ in range(3):
+    t = time.perf_counter()
+    want = np.stack([reference_frame(i) for i in range(batch)])
+    ref_times.append(time.perf_counter() - t)
+  ref_s = float(np.median(ref_times)) / batch
   got = np.asarray(paint(*args))
-  roi_h = np.ceil(bbox[..., 3]) - np.floor(bbox[..., 1]) + 1
-  roi_w = np.ceil(bbox[..., 2]) - np.floor(bbox[..., 0]) + 1
+  runs = jax.vmap(fusion.vertical_runs)(jnp.asarray(pcs[..., 0]))[2][:, -1]
   return {
       'fusion_reference_ms_per_frame': 1e3 * ref_s,
       'fusion_ms_per_frame': 1e3 * ours_s,
@@ -104,8 +110,8 @@ def bench_fusion(batch: int = 16, k: int = 100, reps: int = 5, seed: int = 0) ->
       'fusion_identical': bool(np.array_equal(got, want)),
       'fusion_batch': batch,
       'fusion_k': k,
-      'fusion_frac_roi_beyond_window': float(np.mean((roi_h > fusion.WINDOW[0])
-                                                     | (roi_w > fusion.WINDOW[1]))),
+      'fusion_max_runs_per_frame': int(runs.max()),   # vs fusion.RUN_BLOCK per loop step
+      'fusion_nonzero_px_per_frame': float((pcs[..., 0] != 0).sum((1, 2)).mean()),
   }
 
 

@@ -32,7 +32,7 @@ SYNTH_SCENES = 10
 SYNTH_SAMPLES = 20
 
 
-def demo(workdir: str | pathlib.Path, minutes: float = 8.0, dataroot: str | None = None,
+def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None = None,
          version: str = 'v1.0-mini', total_steps: int = 400, synth_kw: dict | None = None,
          overrides: tuple[str, ...] = ()) -> dict:
   """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}."""

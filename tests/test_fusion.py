@@ -248,7 +248,7 @@ def test_python_slice_matches_numpy():
 
 def test_last_writer_matches_loop():
   rng = np.random.default_rng(1)
-  k = 60
+  k = 100   # 4 bitset words, the last one partial
   rect = np.stack([rng.integers(0, 20, k), rng.integers(0, 25, k), rng.integers(0, 30, k),
                    rng.integers(0, 35, k)], -1).astype(np.int32)
   active = rng.random(k) < 0.8
@@ -275,22 +275,46 @@ def frames():
   return rng, pcs
 
 
-@pytest.mark.parametrize('parity', [True, False])
-def test_gt_fusion_identical_to_reference(frames, parity):
-  rng, pcs = frames
-  o = 64
-  boxes = [random_boxes(rng, o, pc) for pc in pcs]
+@pytest.fixture(scope='module')
+def gt_fns():
+  return {p: jax.jit(lambda *a, p=p: fusion.fusion_pc_hm(*a[:3], make_config(p), boxes=a[3]))
+          for p in (True, False)}
+
+
+def check_gt_fusion(fn, pcs, boxes, parity):
+  """fusion_pc_hm on GT boxes == the reference loop, frame by frame; returns painted pixels [B]."""
   batched = jax.tree.map(lambda *x: jnp.stack(x), *[to_boxes(b) for b in boxes])
   b = len(pcs)
-  got = jax.jit(lambda *a: fusion.fusion_pc_hm(*a[:3], make_config(parity), boxes=a[3]))(
-      jnp.asarray(np.stack(pcs)), jnp.asarray(np.stack([CALIB] * b)),
-      jnp.asarray(np.stack([TRANS_OUT] * b)), batched)
-  painted = 0
+  got = fn(jnp.asarray(np.stack(pcs)), jnp.asarray(np.stack([CALIB] * b)),
+           jnp.asarray(np.stack([TRANS_OUT] * b)), batched)
+  painted = []
   for i in range(b):
     want = ref_gt_pc_hm(pcs[i], boxes[i], CALIB, TRANS_OUT, 60.0, parity)
     np.testing.assert_array_equal(np.asarray(got[i]), want)
-    painted += (want[..., 0] > 0).sum()
-  assert painted > 500   # the test exercises real matches
+    painted.append((want[..., 0] > 0).sum())
+  return np.array(painted)
+
+
+@pytest.mark.parametrize('parity', [True, False])
+def test_gt_fusion_identical_to_reference(frames, gt_fns, parity):
+  rng, pcs = frames
+  boxes = [random_boxes(rng, 64, pc) for pc in pcs]
+  assert check_gt_fusion(gt_fns[parity], pcs, boxes, parity).sum() > 500   # real matches
+
+
+def test_gt_fusion_extreme_maps(gt_fns):
+  """No radar at all, a pixel-wise random map (~22k runs: many loop steps, ties), and full-height
+  columns, in one batch (the loop runs for the densest frame)."""
+  rng = np.random.default_rng(5)
+  dense = np.stack([np.round(rng.uniform(1, 40, (H, W)) * 2) / 2, rng.normal(0, 5, (H, W)),
+                    rng.normal(0, 5, (H, W))], -1).astype(np.float32)
+  columns = np.tile(np.stack([rng.choice([0.0, 10.0, 20.0], W), rng.normal(0, 5, W),
+                              rng.normal(0, 5, W)], -1)[None].astype(np.float32), (H, 1, 1))
+  empty = np.zeros((H, W, 3), np.float32)
+  empty_boxes = np.ones((H, W, 3), np.float32)   # random_boxes draws depths from a map
+  boxes = [random_boxes(rng, 64, pc) for pc in (dense, columns, empty_boxes)]
+  painted = check_gt_fusion(gt_fns[False], [dense, columns, empty], boxes, False)
+  assert (painted[:2] > 100).all() and painted[2] == 0
 
 
 @pytest.mark.parametrize('parity', [True, False])
@@ -310,18 +334,72 @@ def test_pred_fusion_identical_to_reference(frames, parity):
   assert painted > 500
 
 
-def test_window_and_full_map_agree():
-  """The windowed search equals the full-map one on ROIs of every size."""
-  rng = np.random.default_rng(3)
+def ref_closest(depth, roi, lo, hi):
+  """Row-major scan of each ROI: the flat index of the first minimum depth in (lo, hi), or -1."""
+  w = depth.shape[1]
+  out = []
+  for (r0, r1, c0, c1), l, h in zip(roi, lo, hi):
+    win = depth[r0:r1, c0:c1]
+    ok = (win != 0) & (win > l) & (win < h)
+    if not ok.any():
+      out.append(-1)
+      continue
+    y, x = np.unravel_index(np.argmin(np.where(ok, win, np.inf)), win.shape)
+    out.append((r0 + y) * w + c0 + x)
+  return np.array(out)
+
+
+def test_vertical_runs_match_loop():
+  rng = np.random.default_rng(4)
   depth = random_pc_dep(rng)[..., 0]
-  k = 40
+  starts, changes, total = jax.jit(fusion.vertical_runs)(jnp.asarray(depth))
+  runs = []
+  for x in range(W):
+    for y in range(H):
+      if depth[y, x] != 0 and (y == 0 or depth[y, x] != depth[y - 1, x]):
+        end = y + 1
+        while end < H and depth[end, x] == depth[y, x]:
+          end += 1
+        runs.append((x, y, end, depth[y, x]))
+  assert int(total[-1]) == len(runs) > 100
+  got = jax.jit(lambda d: fusion._runs_slice(d, fusion.vertical_runs(d), 0, len(runs) + 5))(
+      jnp.asarray(depth))
+  got = np.stack([np.asarray(g, np.float64) for g in got], -1)
+  np.testing.assert_array_equal(got[:len(runs)], np.array(runs, np.float64))
+  assert (got[len(runs):, 3] == 0).all()   # past the last run: depth 0, never a match
+
+
+@pytest.fixture(scope='module')
+def closest_fns():
+  blocks = (8, fusion.RUN_BLOCK)
+  return {b: jax.jit(lambda *a, b=b: fusion.closest_in_frustum(*a, block=b)) for b in blocks}
+
+
+@pytest.mark.parametrize('kind', ['pillars', 'empty', 'single', 'dense', 'columns'])
+def test_closest_matches_scan(closest_fns, kind):
+  """Any number of runs (several loop steps: block 8, or a dense map), ties, and
+  empty or clipped ROIs give the row-major scan's pixel."""
+  rng = np.random.default_rng(3)
+  depth = {
+      'pillars': lambda: random_pc_dep(rng)[..., 0],
+      'empty': lambda: np.zeros((H, W), np.float32),
+      'single': lambda: np.pad(np.full((1, 1), 20.0, np.float32), ((60, H - 61), (90, W - 91))),
+      # Every pixel its own run, half-metre depths: many ties across rows and columns.
+      'dense': lambda: (np.round(rng.uniform(1, 40, (H, W)) * 2) / 2).astype(np.float32),
+      # Full-height runs: every ROI cuts them, so ties resolve on the ROI's top row.
+      'columns': lambda: np.tile(rng.choice([0.0, 10.0, 20.0], W).astype(np.float32), (H, 1)),
+  }[kind]()
+  k = 100
   r0, c0 = rng.integers(-5, H, k), rng.integers(-5, W, k)
   roi = np.stack([r0, r0 + rng.integers(0, 100, k), c0, c0 + rng.integers(0, 190, k)], -1)
   roi = np.clip(roi, 0, [H, H, W, W]).astype(np.int32)
-  lo = rng.uniform(0, 40, k).astype(np.float32)
-  hi = lo + rng.uniform(0, 10, k).astype(np.float32)
-  args = jnp.asarray(depth), jnp.asarray(roi), jnp.asarray(lo), jnp.asarray(hi)
-  windowed = jax.jit(lambda *a: fusion.closest_in_frustum(*a, window=(16, 24), chunk=3))(*args)
-  full = jax.jit(lambda *a: fusion.closest_in_frustum(*a, window=(H, W)))(*args)
-  np.testing.assert_array_equal(np.asarray(windowed), np.asarray(full))
-  assert (np.asarray(full) >= 0).sum() > 5
+  roi[:5, 1] = roi[:5, 0]   # empty row ranges
+  lo = rng.uniform(0, 30, k).astype(np.float32)
+  hi = lo + rng.uniform(0, 15, k).astype(np.float32)
+  lo[-10:], hi[-10:] = 0, 100   # wide windows
+  want = ref_closest(depth, roi, lo, hi)
+  for fn in closest_fns.values():
+    got = fn(jnp.asarray(depth), jnp.asarray(roi), jnp.asarray(lo), jnp.asarray(hi))
+    np.testing.assert_array_equal(np.asarray(got), want)
+  if kind in ('pillars', 'dense', 'columns'):
+    assert (want >= 0).sum() > 20

@@ -14,13 +14,17 @@ boxes in training, the primary heads' top-K peaks at inference), in order:
 
 Everything runs for all K objects at once, without a loop over objects:
 
-* Step 1-3 is a masked argmin in a fixed-size window (`WINDOW`, dynamic_slice at the ROI's
-  origin), which covers most boxes; the ROIs that do not fit are done on the full map, `CHUNK`
-  objects at a time, in a loop whose trip count is the number of such objects / CHUNK.
+* Step 1-3 works on the map's vertical runs (maximal column segments of one non-zero depth)
+  instead of its pixels: pillars are tall and narrow, so a nuScenes-like map has ~300 runs
+  against ~7500 non-zero pixels. A run's first pixel inside an ROI, in row-major order, is its
+  top row clamped to the ROI's, so each object takes the lexicographic minimum of (depth, flat
+  index of that pixel) over the runs it meets: [K, RUN_BLOCK] masks, RUN_BLOCK runs per step of
+  a loop of ceil(runs / RUN_BLOCK) steps (one on typical maps; exact on any map). The runs are
+  found without a scan over pixels: each column is a bitset of its run tops, and the j-th run
+  is located by a binary search on the words' popcount prefix and a select-bit in its word.
 * Step 4, "last writer wins", is the highest object index whose rectangle covers a pixel. The
-  rectangles are separable (rows x cols), so for blocks of 24 objects the sum over j of
-  2^j * rows_j(y) * cols_j(x) is one small matmul, exact in float32, whose highest set bit
-  (frexp) is the last writer of that block.
+  rectangles are separable (rows x cols), so each row and each column gets a uint32 bitset of
+  the objects covering it; a pixel's last writer is the highest set bit of their AND.
 
 `parity=True` (config.fusion.parity) reproduces the reference exactly, quirks included: the
 half-depth precedence bug thr = max(z) - min(z)/2; output-space box centres mixed with full-res
@@ -42,9 +46,8 @@ from jax import lax
 from cftrack_jax import geometry
 from cftrack_jax import types
 
-WINDOW = (48, 96)     # (rows, cols) of the per-object ROI window on the output map
-CHUNK = 8             # ROIs larger than WINDOW processed on the full map this many at a time
-_BITS = 24            # objects per exact float32 bitmask block in `last_writer`
+RUN_BLOCK = 384   # vertical runs per step of the association loop (~300 on a pillar map)
+_WORD = 32        # objects per uint32 bitset word in `last_writer`
 
 
 # ----------------------------------------------------------------------------- slicing
@@ -61,65 +64,124 @@ def _trunc_int(x: jax.Array) -> jax.Array:
 
 
 # ----------------------------------------------------------------------------- association
-def _closest_in_window(depth, roi, lo, hi, size):
-  """Flat index of the closest frustum pixel of one ROI, searched in a `size` window.
+def _pack_columns(mask: jax.Array) -> jax.Array:
+  """[N,M] bool -> [M, ceil(N/32)] u32: bitsets along axis 0 (bit n % 32 of word n // 32).
 
-  depth: [H,W]; roi: [4] i32 (r0, r1, c0, c1) half-open; lo, hi: [] exclusive depth bounds.
-  The window starts at the ROI origin (moved inside the map), so it holds the whole ROI when the
-  ROI is no larger than `size`. Returns [] i32, -1 when no pixel qualifies.
+  The bits are distinct, so their sum is their OR.
+  """
+  n, m = mask.shape
+  words = -(-n // _WORD)
+  mask = jnp.pad(mask, ((0, words * _WORD - n), (0, 0))).reshape(words, _WORD, m)
+  bits = jnp.left_shift(mask.astype(jnp.uint32), jnp.arange(_WORD, dtype=jnp.uint32)[:, None])
+  return bits.sum(1, dtype=jnp.uint32).T
+
+
+def _select_bit(word: jax.Array, rank: jax.Array) -> jax.Array:
+  """Position of the rank-th (0-based) set bit of each u32 word: a binary search on popcounts."""
+  pos = jnp.zeros(word.shape, jnp.uint32)
+  for step in (16, 8, 4, 2, 1):
+    cand = pos + step
+    below = lax.population_count(word & (jnp.left_shift(jnp.uint32(1), cand) - 1))
+    pos = jnp.where(below.astype(jnp.int32) <= rank, cand, pos)
+  return pos.astype(jnp.int32)
+
+
+def _lowest_bit(word: jax.Array) -> jax.Array:
+  """Position of the lowest set bit of each non-zero u32 word."""
+  return _WORD - 1 - lax.clz(word & (~word + 1)).astype(jnp.int32)
+
+
+def vertical_runs(depth: jax.Array):
+  """The map's vertical runs (maximal column segments of one non-zero depth), as bitsets.
+
+  Args:
+    depth: [H,W] pillar depth map (0 = no radar).
+  Returns:
+    starts: [W*R] u32, column-major bitsets (R = ceil(H/32) words per column) of the runs' top
+    rows; changes: [W,R] u32, the rows where a column's depth differs from the row above;
+    total: [W*R] i32, inclusive prefix counts of the runs over the words of `starts`.
   """
   h, w = depth.shape
-  wh, ww = size
-  r0, r1, c0, c1 = roi[0], roi[1], roi[2], roi[3]
-  sr, sc = jnp.clip(r0, 0, h - wh), jnp.clip(c0, 0, w - ww)
-  win = lax.dynamic_slice(depth, (sr, sc), (wh, ww))
-  rows, cols = sr + jnp.arange(wh), sc + jnp.arange(ww)
-  ok = ((rows >= r0) & (rows < r1))[:, None] & ((cols >= c0) & (cols < c1))[None, :]
-  ok = ok & (win != 0) & (win > lo) & (win < hi)
-  # Row-major argmin in two stages (a flat argmin over the window is ~5x slower on CPU): the
-  # minimum of each row, the first row holding the overall minimum, its first column holding it.
-  masked = jnp.where(ok, win, jnp.inf)
-  row_min = masked.min(axis=1)
-  best = row_min.min()
-  y = jnp.argmax(row_min == best)
-  x = jnp.argmax(lax.dynamic_index_in_dim(masked, y, 0, keepdims=False) == best)
-  return jnp.where(best < jnp.inf, (sr + y) * w + sc + x, -1).astype(jnp.int32)
+  change = jnp.concatenate([jnp.ones((1, w), bool), depth[1:] != depth[:-1]], 0)
+  starts = _pack_columns(change & (depth != 0)).reshape(-1)
+  total = jnp.cumsum(lax.population_count(starts).astype(jnp.int32))
+  return starts, _pack_columns(change), total
+
+
+def _runs_slice(depth, runs, first, block):
+  """Runs first .. first+block-1 (in column-major order of their tops) -> their fields [block].
+
+  Returns (col, top, bottom, d): column, top row, the row below the run, depth (0 past the end).
+  """
+  h, w = depth.shape
+  starts, changes, total = runs
+  words = changes.shape[1]
+  j = first + jnp.arange(block, dtype=jnp.int32)
+  word = jnp.searchsorted(total, j, side='right', method='scan').astype(jnp.int32)
+  exists = word < starts.shape[0]
+  word = jnp.minimum(word, starts.shape[0] - 1)
+  rank = j - (total[word] - lax.population_count(starts[word]).astype(jnp.int32))
+  col, top = word // words, (word % words) * _WORD + _select_bit(starts[word], rank)
+  # bottom: the first change row below top in the run's column, else h.
+  q = jnp.arange(words, dtype=jnp.int32)
+  shift = jnp.clip(top[:, None] + 1 - q * _WORD, 0, _WORD)                     # [block,R]
+  keep = jnp.where(shift >= _WORD, jnp.uint32(0),
+                   ~(jnp.left_shift(jnp.uint32(1), shift.astype(jnp.uint32)) - 1))
+  later = changes[col] & keep
+  bottom = jnp.where(later != 0, _lowest_bit(later) + q * _WORD, h).min(1)
+  d = jnp.where(exists, depth[jnp.minimum(top, h - 1), col], 0.0)
+  return col, top, bottom, d
 
 
 def closest_in_frustum(depth: jax.Array, roi: jax.Array, lo: jax.Array, hi: jax.Array,
-                       window: tuple[int, int] = WINDOW, chunk: int = CHUNK) -> jax.Array:
+                       block: int = RUN_BLOCK) -> jax.Array:
   """For each object, the closest radar pixel in its ROI and depth window.
+
+  Pillars are tall and narrow, so the map holds few vertical runs of constant depth (~300 on a
+  nuScenes-like map, against ~7000 non-zero pixels). Within a run, the first pixel in row-major
+  order inside an ROI is the run's top row clamped to the ROI's, so each object compares its
+  (depth, flat index) lexicographically over the runs: [K, block] masks, `block` runs at a time,
+  in a loop of ceil(runs / block) steps (exact for any map; under vmap the batch's maximum).
 
   Args:
     depth: [H,W] pillar depth map (0 = no radar). roi: [K,4] i32 (r0, r1, c0, c1) half-open pixel
-      ranges. lo, hi: [K] exclusive depth bounds.
+      ranges. lo, hi: [K] exclusive depth bounds. block: runs per loop step.
   Returns:
     [K] i32 flat pixel index y*W + x of the minimum depth (first in row-major order on ties),
     -1 where no pixel qualifies.
   """
   h, w = depth.shape
-  size = (min(window[0], h), min(window[1], w))
-  idx = jax.vmap(functools.partial(_closest_in_window, depth, size=size))(roi, lo, hi)
-  if size == (h, w):
-    return idx
+  runs = vertical_runs(depth)
+  num_runs = runs[2][-1]
+  r0, r1, c0, c1 = (roi[:, i:i + 1] for i in range(4))
+  hi = jnp.where(r1 > r0, hi[:, None], 0.0)   # an empty row range: no depth passes
+  lo = lo[:, None]
+  no_key = jnp.int32(h * w)
+
+  def step(carry):
+    i, best_d, best_key = carry
+    col, top, bottom, d = _runs_slice(depth, runs, i * block, block)
+    # d = 0 (no run) never passes, as lo >= 0.
+    ok = (col >= c0) & (col < c1) & (top < r1) & (bottom > r0) & (d > lo) & (d < hi)
+    masked = jnp.where(ok, d, jnp.inf)                                   # [K, block]
+    d_min = masked.min(1)
+    key = jnp.where(ok & (masked == d_min[:, None]), jnp.maximum(top, r0) * w + col, no_key)
+    key_min = key.min(1)
+    better = (d_min < best_d) | ((d_min == best_d) & (key_min < best_key))
+    return (i + 1, jnp.where(better, d_min, best_d), jnp.where(better, key_min, best_key))
+
   k = roi.shape[0]
-  fits = (roi[:, 1] - roi[:, 0] <= size[0]) & (roi[:, 3] - roi[:, 2] <= size[1])
-  num_big = jnp.sum(~fits)
-  padded = -(-k // chunk) * chunk
-  order = jnp.pad(jnp.argsort(fits, stable=True), (0, padded - k))   # large ROIs first
-  full_map = jax.vmap(functools.partial(_closest_in_window, depth, size=(h, w)))
-
-  def body(i, idx):
-    pos = i * chunk + jnp.arange(chunk)
-    sel = lax.dynamic_slice(order, (i * chunk,), (chunk,))
-    res = full_map(roi[sel], lo[sel], hi[sel])
-    return idx.at[jnp.where(pos < num_big, sel, k)].set(res, mode='drop')
-
-  return lax.fori_loop(0, (num_big + chunk - 1) // chunk, body, idx)
+  init = (jnp.int32(0), jnp.full((k,), jnp.inf, depth.dtype), jnp.full((k,), no_key))
+  _, best_d, best_key = lax.while_loop(lambda c: c[0] * block < num_runs, step, init)
+  return jnp.where(best_d < jnp.inf, best_key, -1)
 
 
 def last_writer(rect: jax.Array, active: jax.Array, shape: tuple[int, int]) -> jax.Array:
   """Index of the last active object whose rectangle covers each pixel.
+
+  The rectangles are separable, so each row and each column gets a bitset of the objects
+  covering it (uint32 words of 32 objects); a pixel's writers are the AND of its row's and
+  column's bitsets, the last one the highest set bit (count-leading-zeros).
 
   Args:
     rect: [K,4] i32 (r0, r1, c0, c1) half-open. active: [K] bool. shape: (H, W).
@@ -128,18 +190,13 @@ def last_writer(rect: jax.Array, active: jax.Array, shape: tuple[int, int]) -> j
   """
   h, w = shape
   k = rect.shape[0]
+  words = -(-k // _WORD)
   ys, xs = jnp.arange(h), jnp.arange(w)
   rows = (ys >= rect[:, :1]) & (ys < rect[:, 1:2]) & active[:, None]          # [K,H]
   cols = (xs >= rect[:, 2:3]) & (xs < rect[:, 3:4])                            # [K,W]
-  blocks = -(-k // _BITS)
-  pad = ((0, blocks * _BITS - k), (0, 0))
-  bits = 2.0 ** jnp.arange(_BITS, dtype=jnp.float32)
-  rows = jnp.pad(rows, pad).reshape(blocks, _BITS, h) * bits[:, None]
-  cols = jnp.pad(cols, pad).reshape(blocks, _BITS, w).astype(jnp.float32)
-  masks = jnp.einsum('njh,njw->nhw', rows, cols, precision=lax.Precision.HIGHEST)  # exact ints
-  _, exponent = jnp.frexp(masks)
-  top = jnp.where(masks > 0, jnp.arange(blocks)[:, None, None] * _BITS + exponent - 1, -1)
-  return top.max(axis=0).astype(jnp.int32)
+  both = _pack_columns(rows)[:, None, :] & _pack_columns(cols)[None, :, :]   # [H,W,words]
+  highest = jnp.arange(words, dtype=jnp.int32) * _WORD + _WORD - 1 - lax.clz(both).astype(jnp.int32)
+  return jnp.where(both != 0, highest, -1).max(-1)
 
 
 def paint_pc_hm(pc_dep: jax.Array, bbox: jax.Array, dep: jax.Array, thresh: jax.Array,
@@ -174,7 +231,9 @@ def paint_pc_hm(pc_dep: jax.Array, bbox: jax.Array, dep: jax.Array, thresh: jax.
   half_w, half_h = hm_to_box_ratio * (x2 - x1) / 2.0, hm_to_box_ratio * (y2 - y1) / 2.0
   pr0, pr1 = python_slice(_trunc_int(cy - half_h), _trunc_int(cy + half_h) + 1, h)
   pc0, pc1 = python_slice(_trunc_int(cx - half_w), _trunc_int(cx + half_w) + 2, w)
-  writer = last_writer(jnp.stack([pr0, pr1, pc0, pc1], -1), matched, (h, w))
+  # The barrier materialises the [K] rectangles: fused, XLA recomputes them per bitset element.
+  rect, matched = lax.optimization_barrier((jnp.stack([pr0, pr1, pc0, pc1], -1), matched))
+  writer = last_writer(rect, matched, (h, w))
   return jnp.where(writer[..., None] >= 0, feat[jnp.maximum(writer, 0)], 0.0)
 
 
