@@ -4,6 +4,8 @@ UV_VERSION := 0.9.5
 TOOLS := $(CURDIR)/.tools
 UV := $(TOOLS)/bin/uv
 export UV_PYTHON_DOWNLOADS := never
+# Bytecode caching saves ~10 s of CPU per process (the devkit and sklearn imports).
+unexport PYTHONDONTWRITEBYTECODE
 export UV_PYTHON := $(shell command -v python3)
 
 .PHONY: demo test test-all env clean

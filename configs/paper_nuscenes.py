@@ -90,16 +90,17 @@ def get_config() -> ml_collections.ConfigDict:
 
   c.track = t = ml_collections.ConfigDict()
   t.num_slots = 128                  # M
-  t.alpha = 1.0
-  t.beta = 0.0
-  t.delta = 0.0
+  # Weights/coasting chosen on synthetic mini_train: python -m eval.ablation_association --study
+  t.alpha = 1.0                      # px^-2
+  t.beta = 0.0                       # m^-2
+  t.delta = 4.0                      # (m/s)^-2
   t.gate = 'area'                    # 'area' (CenterTrack) or 'radius'
   t.radius = 0.0
   t.new_thresh = 0.3
   t.track_thresh = 0.1
   t.pre_thresh = 0.1
-  t.max_age = 1
-  t.propagate = True                 # move unmatched tracks with their velocity
+  t.max_age = 2
+  t.propagate = False                # True: move unmatched tracks with their velocity
   t.matcher = 'greedy'               # 'greedy' or 'hungarian'
 
   c.train = tr = ml_collections.ConfigDict()
