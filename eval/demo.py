@@ -33,7 +33,7 @@ SYNTH_SAMPLES = 20
 
 
 def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None = None,
-         version: str = 'v1.0-mini', total_steps: int = 400, synth_kw: dict | None = None,
+         version: str = 'v1.0-mini', total_steps: int = 1000, synth_kw: dict | None = None,
          overrides: tuple[str, ...] = ()) -> dict:
   """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}."""
   t_start = time.perf_counter()
