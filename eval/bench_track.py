@@ -31,6 +31,7 @@ from cftrack_jax import association
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
+from eval import reference
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -41,25 +42,6 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
     jax.block_until_ready(fn())
     times.append(time.perf_counter() - t0)
   return 1e3 * float(np.median(times))
-
-
-def centertrack_step_numpy(dets_ct, dets_tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
-  """CenterTrack's Tracker.step distance, gates and greedy_assignment (reference §7.2)."""
-  n, m = len(dets_ct), len(tr_ct)
-  dets = dets_ct + dets_tracking
-  item_size = (det_bbox[:, 2] - det_bbox[:, 0]) * (det_bbox[:, 3] - det_bbox[:, 1])
-  track_size = (tr_bbox[:, 2] - tr_bbox[:, 0]) * (tr_bbox[:, 3] - tr_bbox[:, 1])
-  dist = (((tr_ct.reshape(1, -1, 2) - dets.reshape(-1, 1, 2)) ** 2).sum(axis=2))
-  invalid = ((dist > track_size.reshape(1, m)) + (dist > item_size.reshape(n, 1))
-             + (det_cls.reshape(n, 1) != tr_cls.reshape(1, m))) > 0
-  dist = dist + invalid * 1e18
-  matched = []
-  for i in range(dist.shape[0]):
-    j = dist[i].argmin()
-    if dist[i][j] < 1e16:
-      dist[:, j] = 1e18
-      matched.append((i, j))
-  return matched
 
 
 def random_frames(frames: int = 64, k: int = 100, n_det: int = 40, m: int = 128, n_trk: int = 50,
@@ -116,11 +98,12 @@ def bench_association(frames: int = 64, repeats: int = 20) -> dict:
   ours = _median_ms(lambda: greedy(dets, trks), repeats)
   rnd = _median_ms(lambda: rounds(dets, trks), repeats)
   seq = _median_ms(lambda: sequential(dets, trks), repeats)
-  ref = _median_ms(lambda: [centertrack_step_numpy(*c) for c in cases], max(3, repeats // 4))
+  ref = _median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
+                   max(3, repeats // 4))
   # The benchmark compares equal work: check the answers agree.
   got = np.asarray(greedy(dets, trks))
   for f, c in enumerate(cases):
-    want = centertrack_step_numpy(*c)
+    want = reference.centertrack_greedy(*c)
     assert [(i, int(j)) for i, j in enumerate(got[f]) if j >= 0] == [(i, int(j)) for i, j in want]
   return {'association_ms': ours, 'association_rounds_ms': rnd, 'association_sequential_ms': seq,
           'association_numpy_ms': ref, 'association_speedup': ref / ours,

@@ -1,6 +1,6 @@
 """Association against CenterTrack's Tracker.step gating + greedy_assignment (reference §7.2).
 
-The NumPy reference below is written from the reference text, not from CenterTrack's code:
+The NumPy reference (eval/reference.py) is written from the reference text, not from CenterTrack's code:
 squared distance between (ct + tracking) and the track ct, gated by both box areas and the class,
 then rows in order take their argmin while it is < 1e16, and the column is set to 1e18.
 Inputs are quantised to multiples of 0.5 px so float32 and float64 give the same distances and
@@ -17,29 +17,9 @@ from hypothesis import given, settings, strategies as st
 
 from cftrack_jax import association
 from cftrack_jax import types
+from eval.reference import centertrack_greedy
 
 K, M, B = 24, 32, 64     # detection slots, track slots, random cases per batch
-
-
-def centertrack_greedy(ct, tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
-  """NumPy twin of CenterTrack's step distance/gating + greedy_assignment (float64)."""
-  n, m = len(ct), len(tr_ct)
-  if n == 0 or m == 0:
-    return []
-  dets = (ct + tracking).astype(np.float64)
-  item_size = ((det_bbox[:, 2] - det_bbox[:, 0]) * (det_bbox[:, 3] - det_bbox[:, 1]))
-  track_size = ((tr_bbox[:, 2] - tr_bbox[:, 0]) * (tr_bbox[:, 3] - tr_bbox[:, 1]))
-  dist = (((tr_ct.reshape(1, -1, 2) - dets.reshape(-1, 1, 2)) ** 2).sum(axis=2))
-  invalid = ((dist > track_size.reshape(1, m)) + (dist > item_size.reshape(n, 1))
-             + (det_cls.reshape(n, 1) != tr_cls.reshape(1, m))) > 0
-  dist = dist + invalid * 1e18
-  matched = []
-  for i in range(dist.shape[0]):
-    j = dist[i].argmin()
-    if dist[i][j] < 1e16:
-      dist[:, j] = 1e18
-      matched.append((i, j))
-  return matched
 
 
 def random_case(rng, n_det, n_trk, spread):
