@@ -3,7 +3,7 @@
 * forward_<config>_<node>_ms: jitted CFTrackNet inference (fusion from the heads' top-K included)
   per frame, at the config's resolution and batch 1, for node 'dcn' and 'conv'.
 * fusion: K = 100 objects on the 112x200 map. The reference is CenterFusion's per-object NumPy
-  loop (get_dist_thresh + pc_dep_to_hm, tests/test_fusion.py), frame by frame; ours is
+  loop (get_dist_thresh + pc_dep_to_hm, eval/reference.py), frame by frame; ours is
   `fusion.paint_pc_hm` vmapped over a batch of 16 frames, jitted, per frame amortised. Both get
   the same objects (the parity top-K boxes of random head outputs) and must paint identical maps.
   fusion_speedup = reference time / our time.
@@ -28,17 +28,7 @@ from configs import paper_nuscenes
 from configs import synthetic_small
 from cftrack_jax.model import fusion
 from cftrack_jax.model import network
-
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _reference():
-  """The NumPy reference procedure, kept with its tests (tests/test_fusion.py)."""
-  if str(_ROOT) not in sys.path:
-    sys.path.insert(0, str(_ROOT))
-  from tests import test_fusion  # pylint: disable=g-import-not-at-top
-  return test_fusion
-
+from eval import reference
 
 def _time(fn, reps: int) -> float:
   """Median wall seconds of fn() over reps runs, after one warm-up (compilation) run."""
@@ -64,7 +54,7 @@ def bench_forward(config, reps: int, seed: int = 0) -> float:
 
 def fusion_inputs(batch: int, k: int, seed: int = 0):
   """Random pillar maps and the K parity top-K objects of random head outputs, per frame."""
-  ref = _reference()
+  ref = reference
   rng = np.random.default_rng(seed)
   pcs = np.stack([ref.random_pc_dep(rng) for _ in range(batch)])
   outs = [ref.random_outputs(rng, pc) for pc in pcs]
@@ -82,7 +72,7 @@ def bench_fusion(batch: int = 16, k: int = 100, reps: int = 10, seed: int = 0) -
 
   Both timings are medians over `reps` runs (ours) or 3 runs (the reference, ~30 ms each).
   """
-  ref = _reference()
+  ref = reference
   pcs, bbox, dep, thresh, valid = fusion_inputs(batch, k, seed)
   paint = jax.jit(jax.vmap(functools.partial(fusion.paint_pc_hm, max_pc_dist=60.0)))
   args = tuple(jnp.asarray(a) for a in (pcs, bbox, dep, thresh, valid))
