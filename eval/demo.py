@@ -19,6 +19,7 @@ import time
 
 from nuscenes.nuscenes import NuScenes
 
+from configs import synthetic_small
 from cftrack_jax import viz
 from cftrack_jax.data import synth
 from eval import ablation
@@ -46,7 +47,7 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
     print(f'[demo] writing the synthetic world ({kw["scenes"]} scenes) to {data}')
     synth.write_dataset(data, **kw)
 
-  cfg = config_util.load_config('configs/synthetic_small.py')
+  cfg = synthetic_small.get_config()  # the installed configs package: works from any folder
   cfg.dataroot, cfg.version = str(data), version
   cfg.cache_dir = str(work / 'cache')
   cfg.total_steps = total_steps

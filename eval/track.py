@@ -29,6 +29,7 @@ import ml_collections
 import numpy as np
 from flax import traverse_util
 
+from configs import synthetic_small
 from cftrack_jax import export
 from cftrack_jax import gt_detections
 from cftrack_jax import inference
@@ -56,7 +57,8 @@ def run_config(checkpoint: str | None, config_path: str | None, overrides, datar
                        'workdir?)')
     cfg = ml_collections.ConfigDict(json.loads(path.read_text()))
   else:
-    cfg = config_util.load_config(config_path or 'configs/synthetic_small.py')
+    cfg = (config_util.load_config(config_path) if config_path
+           else synthetic_small.get_config())  # the installed configs package
   cfg = config_util.apply_overrides(cfg, list(overrides))
   cfg.dataroot, cfg.version = dataroot, version
   return cfg
