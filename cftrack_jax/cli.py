@@ -64,7 +64,8 @@ def _add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None
 def _add_track(p: argparse.ArgumentParser) -> None:
   src = p.add_mutually_exclusive_group(required=True)
   src.add_argument('--checkpoint', help='a cftrack train workdir (its config and latest weights)')
-  src.add_argument('--detections', help="'gt': track perturbed ground truth instead")
+  src.add_argument('--detections',
+                   help="'gt': perturbed ground truth; or a nuScenes detection results JSON")
   p.add_argument('--noise', default='',
                  help='gt noise: center_px=,depth_m=,velocity_mps=,drop=,fp=,seed= (k=v,...)')
   _add_data_flags(p)

@@ -21,8 +21,8 @@ import pathlib
 
 import ml_collections
 
+from cftrack_jax import file_detections
 from cftrack_jax import tracking
-from cftrack_jax import types
 from eval import evaluate
 from eval import summary
 from eval import track as track_lib
@@ -42,12 +42,6 @@ def variant_track_config(track_cfg: ml_collections.ConfigDict, variant: str):
   return tracking.TrackConfig.from_config(track_cfg, **over)
 
 
-def replay_detect(params, frame, pre_hm, pre_image, extra: types.Detections) -> types.Detections:
-  """A detect_fn that returns the recorded detections of the frame (the scan's `extra`)."""
-  del params, frame, pre_hm, pre_image
-  return extra
-
-
 def ablation_from_results(results_dir, dataroot, version: str, split: str,
                           variants=VARIANTS) -> dict:
   """Replays R/detections.npz with each variant; returns {variant: tracking metrics}."""
@@ -65,7 +59,7 @@ def ablation_from_results(results_dir, dataroot, version: str, split: str,
   table = {}
   for variant in variants:
     track_cfg = variant_track_config(cfg.track, variant)
-    results, _ = track_lib.track_split(cfg, seqs, replay_detect, None,
+    results, _ = track_lib.track_split(cfg, seqs, file_detections.replay, None,
                                        run['scenes_per_batch'], extras=recorded,
                                        track_cfg=track_cfg)
     out = results_dir / 'ablation' / variant

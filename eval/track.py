@@ -31,6 +31,7 @@ from flax import traverse_util
 
 from configs import synthetic_small
 from cftrack_jax import export
+from cftrack_jax import file_detections
 from cftrack_jax import gt_detections
 from cftrack_jax import inference
 from cftrack_jax import tracking
@@ -154,6 +155,23 @@ def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bo
   return results, dict(compile_s=compile_s, track_s=run_s)
 
 
+def file_extras(results: dict, seqs, cfg, scenes_per_batch: int) -> list[types.Detections]:
+  """Per scene batch (as track_split groups them), a detections file's Detections [S,C,T,K]."""
+  groups = group_scenes(seqs, tuple(cfg.data.cameras))
+  spb = max(1, min(scenes_per_batch, len(groups)))
+  image_wh = (cfg.data.image_w, cfg.data.image_h)
+  batches = []
+  for start in range(0, len(groups), spb):
+    chunk = groups[start:start + spb]
+    chunk = chunk + [chunk[-1]] * (spb - len(chunk))
+    rows = [[file_detections.sequence_detections(results, seq.frames, seq.sample_tokens,
+                                                 image_wh, int(cfg.decode.K)) for seq in group]
+            for group in chunk]
+    batches.append(jax.tree.map(lambda *a: np.stack(a), *[
+        jax.tree.map(lambda *c: np.stack(c), *row) for row in rows]))
+  return batches
+
+
 def network_share(cfg, variables, seqs, reps: int = 1) -> dict:
   """ms/frame of the network forward (incl. fusion) and of the fusion alone, on the split's
   first sequence's frames batched (the same shapes the scan runs per frame)."""
@@ -231,23 +249,24 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   Returns timing.json's content.
   """
   if (checkpoint is None) == (detections is None):
-    raise TrackError('give exactly one of --checkpoint W and --detections gt')
-  if detections not in (None, 'gt'):
-    raise TrackError(f'--detections {detections!r}: only "gt" (perturbed ground truth) is '
-                     'supported; a detections file is not')
+    raise TrackError('give exactly one of --checkpoint W and --detections gt|FILE.json')
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   seqs = load_split(cfg, split, source)
   load_s = time.perf_counter() - t0
+  extras = None
   if checkpoint:
     variables = load_variables(checkpoint)
     detect_fn = inference.make_detect_fn(cfg)
-  else:
+  elif detections == 'gt':
     variables = gt_detections.Noise.parse(noise)
     detect_fn = gt_detections.detect
+  else:  # a nuScenes detection results file
+    variables, detect_fn = None, file_detections.replay
+    extras = file_extras(file_detections.load_results(detections), seqs, cfg, scenes_per_batch)
   results, timing = track_split(cfg, seqs, detect_fn, variables, scenes_per_batch,
-                                with_gt=checkpoint is None)
+                                with_gt=detections == 'gt', extras=extras)
   t0 = time.perf_counter()
   write_results(results, seqs, out_dir)
   save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
