@@ -45,6 +45,19 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
 }
 
 
+def median_ms(fn: Callable[[], object], repeats: int) -> float:
+  """Median wall milliseconds of fn() over `repeats` runs, after one warm-up (compile) run."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  jax.block_until_ready(fn())
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    times.append(time.perf_counter() - t0)
+  return 1e3 * float(np.median(times))
+
+
 class BenchError(ValueError):
   """An unknown benchmark name or a benchmark that returned something other than flat figures."""
 

@@ -28,18 +28,8 @@ from configs import paper_nuscenes
 from configs import synthetic_small
 from cftrack_jax.model import fusion
 from cftrack_jax.model import network
+from eval import bench
 from eval import reference
-
-def _time(fn, reps: int) -> float:
-  """Median wall seconds of fn() over reps runs, after one warm-up (compilation) run."""
-  jax.block_until_ready(fn())
-  times = []
-  for _ in range(reps):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t)
-  return float(np.median(times))
-
 
 def bench_forward(config, reps: int, seed: int = 0) -> float:
   """ms per frame of the jitted inference forward (batch 1) at the config's resolution."""
@@ -49,7 +39,7 @@ def bench_forward(config, reps: int, seed: int = 0) -> float:
   inputs['image'] = jnp.asarray(rng.integers(0, 256, inputs['image'].shape), jnp.uint8)
   inputs['pre_image'] = jnp.asarray(rng.integers(0, 256, inputs['image'].shape), jnp.uint8)
   forward = jax.jit(lambda v, x: network.CFTrackNet(config).apply(v, **x))
-  return 1e3 * _time(lambda: forward(variables, inputs), reps)
+  return bench.median_ms(lambda: forward(variables, inputs), reps)
 
 
 def fusion_inputs(batch: int, k: int, seed: int = 0):
@@ -76,7 +66,7 @@ def bench_fusion(batch: int = 16, k: int = 100, reps: int = 10, seed: int = 0) -
   pcs, bbox, dep, thresh, valid = fusion_inputs(batch, k, seed)
   paint = jax.jit(jax.vmap(functools.partial(fusion.paint_pc_hm, max_pc_dist=60.0)))
   args = tuple(jnp.asarray(a) for a in (pcs, bbox, dep, thresh, valid))
-  ours_s = _time(lambda: paint(*args), reps) / batch
+  ours_s = bench.median_ms(lambda: paint(*args), reps) / 1e3 / batch
 
   def reference_frame(i):
     pc = np.ascontiguousarray(pcs[i].transpose(2, 0, 1))

@@ -19,9 +19,7 @@ Times are medians over `repeats` runs after a warm-up (compilation excluded).
 from __future__ import annotations
 
 import json
-import time
 import types as pytypes
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -31,17 +29,8 @@ from cftrack_jax import association
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
+from eval import bench
 from eval import reference
-
-
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-  jax.block_until_ready(fn())
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t0)
-  return 1e3 * float(np.median(times))
 
 
 def random_frames(frames: int = 64, k: int = 100, n_det: int = 40, m: int = 128, n_trk: int = 50,
@@ -95,10 +84,10 @@ def bench_association(frames: int = 64, repeats: int = 20) -> dict:
   greedy = run(association.greedy_match)
   rounds = run(lambda c: association.greedy_match(c, 'rounds'))
   sequential = run(lambda c: association.greedy_match(c, 'sequential'))
-  ours = _median_ms(lambda: greedy(dets, trks), repeats)
-  rnd = _median_ms(lambda: rounds(dets, trks), repeats)
-  seq = _median_ms(lambda: sequential(dets, trks), repeats)
-  ref = _median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
+  ours = bench.median_ms(lambda: greedy(dets, trks), repeats)
+  rnd = bench.median_ms(lambda: rounds(dets, trks), repeats)
+  seq = bench.median_ms(lambda: sequential(dets, trks), repeats)
+  ref = bench.median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
                    max(3, repeats // 4))
   # The benchmark compares equal work: check the answers agree.
   got = np.asarray(greedy(dets, trks))
@@ -148,8 +137,8 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
     detect_fn = gt_detections.detect
     params = gt_detections.Noise.create(center_px=2.0, drop=0.05, fp=1.0)
   cfg = tracking.TrackConfig.from_config({}, num_slots=num_slots, max_age=2)
-  scan = _median_ms(lambda: tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
-  loop = _median_ms(lambda: tracking.track_scene_loop(detect_fn, params, scene, cfg),
+  scan = bench.median_ms(lambda: tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
+  loop = bench.median_ms(lambda: tracking.track_scene_loop(detect_fn, params, scene, cfg),
                     max(2, repeats // 2))
   out = {'track_scene_ms': scan, 'track_loop_ms': loop, 'track_scene_speedup': loop / scan,
          'track_ms_per_frame': scan / frames, 'track_frames': frames,
@@ -158,7 +147,7 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
     state = tracking.init_state(num_slots, input_hw)
     pre_hm = jnp.zeros(tuple(input_hw) + (1,), jnp.float32)
     det_all = jax.jit(jax.vmap(lambda f, e: detect_fn(params, f, pre_hm, state.pre_image, e)))
-    det_ms = _median_ms(lambda: det_all(scene.frames, scene.extra), repeats)
+    det_ms = bench.median_ms(lambda: det_all(scene.frames, scene.extra), repeats)
     out.update(detect_ms_per_frame=det_ms / frames, detect_share=det_ms / scan)
   return out
 
