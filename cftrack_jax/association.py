@@ -26,10 +26,13 @@ CenterTrack would have rejected.
 
 Matchers over the same cost and gates:
 * `greedy_match`: rows in order (detections in descending score) each take their cheapest free
-  track, exactly CenterTrack's `greedy_assignment`. Two exact implementations: parallel rounds
-  (`_greedy_rounds`, proof there: a handful of wide steps instead of one step per row) and the
-  literal row-by-row loop (`_greedy_sequential`, a `lax.while_loop` bounded by the number of
-  valid rows, so padded rows cost nothing); 'auto' picks per backend.
+  track, exactly CenterTrack's `greedy_assignment`. Three exact implementations: parallel rounds
+  (`_greedy_rounds`, proof there: a handful of wide steps instead of one step per row), the
+  literal row-by-row loop over the matrix (`greedy_match_sequential`) and the same loop without
+  the matrix (`greedy_associate`: each step computes its row's costs). The row loops run to the
+  last valid row, and under vmap once for the whole batch (`_batch_native`), so padded rows and
+  batching cost nothing. `associate` picks per backend: the streamed loop on CPU, the rounds on
+  accelerators.
 * `hungarian_match`: optimal assignment (optax.assignment.hungarian_algorithm); pairs through a
   gate are rejected afterwards, as CenterTrack's `--hungarian` does.
 * `soft_match`: a differentiable relaxation (row softmin or Sinkhorn with a dustbin) whose
@@ -78,6 +81,67 @@ def _box_area(bbox):
   return (bbox[..., 2] - bbox[..., 0]) * (bbox[..., 3] - bbox[..., 1])
 
 
+class Slots(NamedTuple):
+  """What the cost reads of one side of the match, one array per scalar component, [N] each.
+
+  x, y: the position compared (detections: centre + displacement, i.e. where the detection was
+  one frame ago; tracks: where the track was last seen), full-res px; depth (m; tracks: moved by
+  their own vz * dt); vx, vy, vz (m/s); area: box area (px^2); cls: i32; valid: bool.
+  Split per component because on XLA:CPU a reduction over a trailing axis of 2 or 3 costs far
+  more than the arithmetic itself.
+  """
+  x: jax.Array
+  y: jax.Array
+  depth: jax.Array
+  vx: jax.Array
+  vy: jax.Array
+  vz: jax.Array
+  area: jax.Array
+  cls: jax.Array
+  valid: jax.Array
+
+
+def detection_slots(dets: types.Detections) -> Slots:
+  prev = dets.center + dets.tracking
+  v = dets.velocity
+  return Slots(x=prev[..., 0], y=prev[..., 1], depth=dets.depth, vx=v[..., 0], vy=v[..., 1],
+               vz=v[..., 2], area=_box_area(dets.bbox), cls=dets.cls, valid=dets.valid)
+
+
+def track_slots(tracks: types.TrackState, dt=0.0) -> Slots:
+  v = tracks.velocity
+  return Slots(x=tracks.center[..., 0], y=tracks.center[..., 1],
+               depth=tracks.depth + v[..., 2] * dt, vx=v[..., 0], vy=v[..., 1], vz=v[..., 2],
+               area=_box_area(tracks.bbox), cls=tracks.cls, valid=tracks.id >= 0)
+
+
+def pair_costs(a: Slots, b: Slots, alpha, beta, delta, gate: str = 'area',
+               radius=0.0) -> Costs:
+  """The cost and the gates of every pair of `a` (detections) and `b` (tracks), elementwise.
+
+  The one definition of the cost: `a` and `b` broadcast against each other ([K,1] and [1,M] for
+  a matrix, [B,1] and [B,M] for one row of B frames). Terms whose weight is a literal 0 are
+  skipped, so the pixel-only cost is exactly alpha times CenterTrack's squared distance.
+  """
+  if gate not in GATES:
+    raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
+  dx, dy = a.x - b.x, a.y - b.y
+  pixel = dx * dx + dy * dy
+  cost = alpha * pixel
+  if not _is_zero(beta):
+    dd = a.depth - b.depth
+    cost = cost + beta * (dd * dd)
+  if not _is_zero(delta):
+    dvx, dvy, dvz = a.vx - b.vx, a.vy - b.vy, a.vz - b.vz
+    cost = cost + delta * (dvx * dvx + dvy * dvy + dvz * dvz)
+  allowed = a.valid & b.valid & (a.cls == b.cls)
+  if gate == 'area':
+    allowed &= (pixel <= a.area) & (pixel <= b.area)
+  else:
+    allowed &= pixel <= radius * radius
+  return Costs(cost=jnp.asarray(cost), allowed=jnp.asarray(allowed), pixel=jnp.asarray(pixel))
+
+
 def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
                    gate: str = 'area', radius: float = 0.0, dt=0.0) -> Costs:
   """The cost matrix and the gate mask of one frame.
@@ -91,30 +155,9 @@ def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta
     dt: [] seconds since the tracks were last updated (moves the track depth by vz * dt).
   Returns: Costs with [K,M] arrays.
   """
-  if gate not in GATES:
-    raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
-  # Written per component: on XLA:CPU a reduction over a trailing axis of 2 or 3 costs far
-  # more than the arithmetic itself. Terms whose weight is a literal 0 are skipped.
-  prev = dets.center + dets.tracking                                   # [K,2]
-  dx = prev[:, None, 0] - tracks.center[None, :, 0]
-  dy = prev[:, None, 1] - tracks.center[None, :, 1]
-  pixel = dx * dx + dy * dy                                            # [K,M]
-  cost = alpha * pixel
-  if not _is_zero(beta):
-    track_depth = tracks.depth + tracks.velocity[:, 2] * dt
-    dd = dets.depth[:, None] - track_depth[None, :]
-    cost = cost + beta * (dd * dd)
-  if not _is_zero(delta):
-    vel = sum(jnp.square(dets.velocity[:, None, a] - tracks.velocity[None, :, a]) for a in range(3))
-    cost = cost + delta * vel
-  allowed = (dets.valid[:, None] & (tracks.id[None, :] >= 0)
-             & (dets.cls[:, None] == tracks.cls[None, :]))
-  if gate == 'area':
-    allowed &= ((pixel <= _box_area(dets.bbox)[:, None])
-                & (pixel <= _box_area(tracks.bbox)[None, :]))
-  else:
-    allowed &= pixel <= radius * radius
-  return Costs(cost=jnp.asarray(cost), allowed=jnp.asarray(allowed), pixel=jnp.asarray(pixel))
+  a = jax.tree.map(lambda x: x[:, None], detection_slots(dets))
+  b = jax.tree.map(lambda x: x[None, :], track_slots(tracks, dt))
+  return pair_costs(a, b, alpha, beta, delta, gate=gate, radius=radius)
 
 
 # ----------------------------------------------------------------------------- greedy
@@ -172,29 +215,120 @@ def _greedy_rounds(cost, allowed):
   return match
 
 
-def _greedy_sequential(cost, allowed, valid_rows):
-  """The literal CenterTrack loop: row i takes argmin of the free allowed columns.
+def _batch_native(batched_fn):
+  """A per-example function made from one written for a leading batch axis (for while loops).
 
-  Rows are visited in index order up to the last valid row (a `lax.while_loop`, so padded rows
-  cost nothing). Returns row_to_col [K] i32 (-1 = none).
+  `jax.vmap` of a `lax.while_loop` whose trip count differs between examples batches the loop
+  counter as well, so every `x[i]` in the body becomes a gather and every `.at[i].set` a
+  scatter. Written for a batch, the counter stays one scalar (the loop runs to the batch's
+  longest trip count) and row reads are plain dynamic slices. The returned function computes
+  one example; under `vmap` (nested to any depth, inside jit and scan) it calls `batched_fn`
+  once on all the examples, the vmapped axes merged into one.
+
+  batched_fn(*args): every leaf of args and of its outputs has the leading batch axis.
   """
-  k, m = cost.shape
-  inf = jnp.asarray(jnp.inf, cost.dtype)
-  c = jnp.where(allowed, cost, inf)
-  n = jnp.max(jnp.where(valid_rows, jnp.arange(k) + 1, 0))
+  def broadcast(args, in_batched, size):
+    return [jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (size,) + x.shape), a, ab)
+            for a, ab in zip(args, in_batched)]
+
+  @jax.custom_batching.custom_vmap
+  def merged(*args):
+    return batched_fn(*args)
+
+  @merged.def_vmap
+  def _merged_rule(axis_size, in_batched, *args):
+    args = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]),
+                        broadcast(args, in_batched, axis_size))
+    out = jax.tree.map(lambda y: y.reshape((axis_size, -1) + y.shape[1:]), merged(*args))
+    return out, jax.tree.map(lambda _: True, out)
+
+  @jax.custom_batching.custom_vmap
+  def single(*args):
+    return jax.tree.map(lambda y: y[0], merged(*jax.tree.map(lambda x: x[None], args)))
+
+  @single.def_vmap
+  def _single_rule(axis_size, in_batched, *args):
+    out = merged(*broadcast(args, in_batched, axis_size))
+    return out, jax.tree.map(lambda _: True, out)
+
+  return single
+
+
+def _greedy_loop(row_cost, num_rows, shape):
+  """The literal CenterTrack loop over B frames at once: rows i < num_rows, in order, each take
+  the cheapest free column (first index on ties, as np.argmin); an all-inf row takes none.
+
+  row_cost(i) -> [B,M] the gated cost of row i of every frame (inf = not allowed).
+  num_rows: [] i32 rows to visit (the last valid row of any frame + 1); shape: (B, K, M).
+  Returns row_to_col [B,K] i32 (-1 = none).
+  """
+  b, k, m = shape
+  inf = jnp.float32(jnp.inf)
+  cols = jax.lax.broadcasted_iota(jnp.int32, (b, m), 1)
 
   def body(carry):
     i, match, free = carry
-    row = jnp.where(free, c[i], inf)
-    j = first_argmin(row)
-    ok = row[j] < inf
-    match = match.at[i].set(jnp.where(ok, j, -1))
-    free = free.at[j].set(free[j] & ~ok)
-    return i + 1, match, free
+    row = jnp.where(free, row_cost(i), inf)
+    j = jnp.where(jnp.min(row, axis=1) < inf, first_argmin(row, axis=1), -1)
+    match = jax.lax.dynamic_update_index_in_dim(match, j, i, 0)
+    return i + 1, match, free & (cols != j[:, None])
 
-  init = (jnp.asarray(0), jnp.full((k,), -1, jnp.int32), jnp.ones((m,), bool))
-  _, match, _ = jax.lax.while_loop(lambda s: s[0] < n, body, init)
-  return match
+  init = (jnp.int32(0), jnp.full((k, b), -1, jnp.int32), jnp.ones((b, m), bool))
+  _, match, _ = jax.lax.while_loop(lambda c: c[0] < num_rows, body, init)
+  return match.T
+
+
+def _num_rows(valid):
+  """[] i32: the last True row of any frame of valid [B,K], plus one."""
+  return jnp.max(jnp.where(valid, jnp.arange(valid.shape[1], dtype=jnp.int32) + 1, 0))
+
+
+def _greedy_sequential_batched(cost, valid_rows):
+  """cost [B,K,M] (inf = not allowed), valid_rows [B,K] -> row_to_col [B,K]."""
+  rows = jnp.swapaxes(cost, 0, 1)                                      # [K,B,M]
+  read = lambda i: jax.lax.dynamic_index_in_dim(rows, i, 0, keepdims=False)
+  return _greedy_loop(read, _num_rows(valid_rows), cost.shape)
+
+
+_greedy_sequential = _batch_native(_greedy_sequential_batched)
+
+
+def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
+                     gate: str = 'area', radius=0.0, dt=0.0) -> jax.Array:
+  """`greedy_match(pairwise_costs(...), 'sequential')` without the [K,M] cost matrix.
+
+  Each step of the row loop computes the cost of its one row against the M tracks (the same
+  `pair_costs`), so a frame costs (valid rows) x M instead of K x M, and nothing [K,M] is ever
+  written. The fastest exact greedy on CPU (eval/bench_track.py). Returns row_to_col [K] i32.
+  """
+  if gate not in GATES:
+    raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
+  weights = (alpha, beta, delta, radius)
+  static = [w if isinstance(w, (int, float)) else None for w in weights]
+  traced = [jnp.asarray(w, jnp.float32) for w, s in zip(weights, static) if s is None]
+
+  def batched(det: Slots, trk: Slots, traced):
+    it = iter(traced)
+    w = [s if s is not None else next(it)[:, None] for s in static]        # [B,1] if traced
+    rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1)[..., None], det)   # [K,B,1]
+
+    def row_cost(i):
+      a = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, keepdims=False), rows)
+      c = pair_costs(a, trk, w[0], w[1], w[2], gate=gate, radius=w[3])
+      return jnp.where(c.allowed, c.cost, jnp.inf)
+
+    b, k = det.valid.shape
+    return _greedy_loop(row_cost, _num_rows(det.valid), (b, k, trk.valid.shape[1]))
+
+  return _batch_native(batched)(detection_slots(dets), track_slots(tracks, dt), traced)
+
+
+def _greedy_method(method: str) -> str:
+  if method == 'auto':
+    return 'sequential' if jax.default_backend() == 'cpu' else 'rounds'
+  if method not in ('rounds', 'sequential'):
+    raise ValueError(f"greedy method must be 'auto', 'rounds' or 'sequential', got {method!r}")
+  return method
 
 
 def greedy_match(costs: Costs, method: str = 'auto') -> jax.Array:
@@ -202,22 +336,18 @@ def greedy_match(costs: Costs, method: str = 'auto') -> jax.Array:
 
   method: 'rounds' (`_greedy_rounds`: a few wide steps), 'sequential' (one narrow step per
   valid row) or 'auto': sequential on CPU, where XLA's per-iteration overhead is small and the
-  narrow steps win (eval/bench_track.py: 1.4 ms vs 3.3 ms for 64 frames of K=100 x M=128),
-  rounds on accelerators, where every while-loop iteration costs a host round trip. Both give
-  the same matches.
+  narrow steps win (eval/bench_track.py), rounds on accelerators, where every while-loop
+  iteration costs a round trip to the host. Both give the same matches.
   """
-  if method == 'auto':
-    method = 'sequential' if jax.default_backend() == 'cpu' else 'rounds'
-  if method == 'rounds':
+  if _greedy_method(method) == 'rounds':
     return _greedy_rounds(costs.cost, costs.allowed)
-  if method == 'sequential':
-    return greedy_match_sequential(costs)
-  raise ValueError(f"greedy method must be 'auto', 'rounds' or 'sequential', got {method!r}")
+  return greedy_match_sequential(costs)
 
 
 def greedy_match_sequential(costs: Costs) -> jax.Array:
   """Same result as greedy_match, one row at a time (a lax.while_loop over the valid rows)."""
-  return _greedy_sequential(costs.cost, costs.allowed, jnp.any(costs.allowed, axis=1))
+  return _greedy_sequential(jnp.where(costs.allowed, costs.cost, jnp.inf),
+                            jnp.any(costs.allowed, axis=1))
 
 
 # ----------------------------------------------------------------------------- hungarian
@@ -307,6 +437,9 @@ def associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, del
               gate: str = 'area', radius: float = 0.0, matcher: str = 'greedy',
               dt=0.0) -> tuple[jax.Array, jax.Array]:
   """Hard association of one frame: (row_to_col [K] i32, col_to_row [M] i32), -1 = unmatched."""
-  costs = pairwise_costs(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
-  r2c = match(costs, matcher)
+  if matcher == 'greedy' and _greedy_method('auto') == 'sequential':
+    r2c = greedy_associate(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
+  else:
+    costs = pairwise_costs(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
+    r2c = match(costs, matcher)
   return r2c, col_to_row(r2c, tracks.id.shape[0])

@@ -7,8 +7,11 @@ Figures (flat, DESIGN.md: a ratio against a reference measured in the same run i
   K = 100 detection slots (40 valid) and M = 128 track slots (50 live), all frames in one call;
   association_numpy_ms: CenterTrack's Tracker.step distance/gating + greedy_assignment loop in
   NumPy on the same, unpadded inputs, frame after frame; association_speedup.
-  association_rounds_ms / association_sequential_ms: the two exact greedy implementations
-  ('auto', used for association_ms, picks one per backend).
+  association_ms is `association.associate`, what the tracker runs ('auto': the streamed row
+  loop on CPU, the rounds on accelerators). The exact greedy implementations one by one:
+  association_streamed_ms (`greedy_associate`: row costs computed inside the row loop),
+  association_sequential_ms (the row loop over a precomputed [K,M] matrix) and
+  association_rounds_ms (parallel rounds over the matrix).
 * track_scene_ms: `tracking.track_scene_jit` (one lax.scan) over a `scene_frames`-frame scene;
   track_loop_ms: the Python loop of the jitted step over the same scene; track_scene_speedup.
   track_ms_per_frame. With a network detect_fn: detect_ms_per_frame and detect_share (the
@@ -72,30 +75,31 @@ def bench_association(frames: int = 64, repeats: int = 20) -> dict:
   dets, trks, cases = random_frames(frames)
   dets, trks = jax.device_put((dets, trks))
 
-  def run(matcher):
-    @jax.jit
-    def fn(d, t):
-      def one(d, t):
-        c = association.pairwise_costs(d, t, 1.0, 0.0, 0.0, gate='area')
-        return matcher(c)
-      return jax.vmap(one)(d, t)
-    return fn
+  def run(one):
+    return jax.jit(jax.vmap(one))
 
-  greedy = run(association.greedy_match)
-  rounds = run(lambda c: association.greedy_match(c, 'rounds'))
-  sequential = run(lambda c: association.greedy_match(c, 'sequential'))
-  ours = bench.median_ms(lambda: greedy(dets, trks), repeats)
-  rnd = bench.median_ms(lambda: rounds(dets, trks), repeats)
-  seq = bench.median_ms(lambda: sequential(dets, trks), repeats)
+  def on_matrix(method):
+    return run(lambda d, t: association.greedy_match(
+        association.pairwise_costs(d, t, 1.0, 0.0, 0.0, gate='area'), method))
+
+  variants = {
+      'association_ms': run(lambda d, t: association.associate(d, t, 1.0, 0.0, 0.0)[0]),
+      'association_streamed_ms': run(
+          lambda d, t: association.greedy_associate(d, t, 1.0, 0.0, 0.0)),
+      'association_sequential_ms': on_matrix('sequential'),
+      'association_rounds_ms': on_matrix('rounds'),
+  }
+  out = {name: bench.median_ms(lambda: fn(dets, trks), repeats) for name, fn in variants.items()}
   ref = bench.median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
-                   max(3, repeats // 4))
-  # The benchmark compares equal work: check the answers agree.
-  got = np.asarray(greedy(dets, trks))
-  for f, c in enumerate(cases):
-    want = reference.centertrack_greedy(*c)
-    assert [(i, int(j)) for i, j in enumerate(got[f]) if j >= 0] == [(i, int(j)) for i, j in want]
-  return {'association_ms': ours, 'association_rounds_ms': rnd, 'association_sequential_ms': seq,
-          'association_numpy_ms': ref, 'association_speedup': ref / ours,
+                        max(3, repeats // 4))
+  # The benchmark compares equal work: check that every variant gives the reference's matches.
+  for name, fn in variants.items():
+    got = np.asarray(fn(dets, trks))
+    for f, c in enumerate(cases):
+      want = reference.centertrack_greedy(*c)
+      pairs = [(i, int(j)) for i, j in enumerate(got[f]) if j >= 0]
+      assert pairs == [(i, int(j)) for i, j in want], (name, f)
+  return {**out, 'association_numpy_ms': ref, 'association_speedup': ref / out['association_ms'],
           'association_frames': frames}
 
 

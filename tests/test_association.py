@@ -79,7 +79,8 @@ def stack(items):
 def _batched(dets, tracks):
   def one(d, t):
     c = association.pairwise_costs(d, t, 1.0, 0.0, 0.0, gate='area')
-    return association.greedy_match(c, 'rounds'), association.greedy_match(c, 'sequential')
+    return (association.greedy_match(c, 'rounds'), association.greedy_match(c, 'sequential'),
+            association.greedy_associate(d, t, 1.0, 0.0, 0.0, gate='area'))
   return jax.vmap(one)(dets, tracks)
 
 
@@ -94,19 +95,20 @@ def _run_batch(seed):
     padded.append((d, t))
   dets = stack([p[0] for p in padded])
   tracks = stack([p[1] for p in padded])
-  rounds, seq = jax.device_get(_batched(dets, tracks))
-  return cases, rounds, seq
+  rounds, seq, streamed = jax.device_get(_batched(dets, tracks))
+  return cases, rounds, seq, streamed
 
 
 @settings(max_examples=30, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_greedy_equals_centertrack(seed):
-  cases, rounds, seq = _run_batch(seed)
+  cases, rounds, seq, streamed = _run_batch(seed)
   for b, (case, slots) in enumerate(cases):
     want = centertrack_greedy(*case)
     got = [(i, int(np.where(slots == j)[0][0])) for i, j in enumerate(rounds[b]) if j >= 0]
     assert got == want, (b, got, want)
     np.testing.assert_array_equal(rounds[b], seq[b])
+    np.testing.assert_array_equal(rounds[b], streamed[b])
 
 
 def _costs_batch(seed, beta, delta, gate='area'):
@@ -129,8 +131,9 @@ def _one_to_one(dets, tracks, beta, delta):
   def one(d, t):
     c = association.pairwise_costs(d, t, 1.0, beta, delta, gate='radius', radius=25.0)
     g = association.greedy_match(c, 'rounds')
-    return (g, association.greedy_match(c, 'sequential'), association.hungarian_match(c),
-            c.allowed)
+    streamed = association.greedy_associate(d, t, 1.0, beta, delta, gate='radius', radius=25.0)
+    return (g, association.greedy_match(c, 'sequential'), streamed,
+            association.hungarian_match(c), c.allowed)
   return jax.vmap(one)(dets, tracks)
 
 
@@ -139,8 +142,10 @@ def _one_to_one(dets, tracks, beta, delta):
        delta=st.sampled_from([0.0, 10.0]))
 def test_matches_are_one_to_one_and_gated(seed, beta, delta):
   dets, tracks = _costs_batch(seed, beta, delta)
-  g, s, h, allowed = jax.device_get(_one_to_one(dets, tracks, np.float32(beta), np.float32(delta)))
+  g, s, streamed, h, allowed = jax.device_get(
+      _one_to_one(dets, tracks, np.float32(beta), np.float32(delta)))
   np.testing.assert_array_equal(g, s)      # rounds == sequential with depth/velocity terms too
+  np.testing.assert_array_equal(g, streamed)
   for r2c, ok in zip(list(g) + list(h), list(allowed) * 2):
     j = r2c[r2c >= 0]
     assert len(np.unique(j)) == len(j)
@@ -219,3 +224,20 @@ def test_soft_match_gradients_and_low_temperature():
   for name, g in zip(('center', 'tracking', 'depth', 'velocity'), g_dets):
     g = np.asarray(g)
     assert np.all(np.isfinite(g)) and np.any(g != 0), name
+
+
+def test_streamed_greedy_under_nested_vmap_and_alone():
+  # The batch-native row loop merges nested vmaps into one batch and also runs on one frame.
+  rng = np.random.default_rng(3)
+  frames = [pad_case(random_case(rng, K, M, 60.0), rng=rng)[:2] for _ in range(6)]
+  dets, tracks = stack([f[0] for f in frames]), stack([f[1] for f in frames])
+  flat = jax.jit(jax.vmap(lambda d, t: association.greedy_match(
+      association.pairwise_costs(d, t, 1.0, 0.0, 0.0), 'rounds')))(dets, tracks)
+  grid = lambda x: x.reshape((2, 3) + x.shape[1:])
+  nested = jax.jit(jax.vmap(jax.vmap(
+      lambda d, t: association.greedy_associate(d, t, 1.0, 0.0, 0.0))))(
+          jax.tree.map(grid, dets), jax.tree.map(grid, tracks))
+  np.testing.assert_array_equal(np.asarray(nested).reshape(flat.shape), flat)
+  alone = association.greedy_associate(*jax.tree.map(lambda x: x[4], (dets, tracks)),
+                                       1.0, 0.0, 0.0)
+  np.testing.assert_array_equal(alone, flat[4])
