@@ -23,6 +23,10 @@ matching lets a new object near a parked row take a neighbour's track). Noise (`
 
 True boxes score 0.9 + 0.1 u and false boxes 0.3 + 0.6 u (u uniform), so high-score detections
 are mostly true; the slots are sorted by descending score as the decoder's are.
+
+The ground truth replayed is what the devkit evaluates (`evaluated`): a box with no lidar and
+no radar point (`Boxes.num_pts == 0`) is not fed, as filter_eval_boxes drops it from the devkit's
+ground truth; the tracker coasts over such a gap and the devkit interpolates both sides alike.
 """
 
 from __future__ import annotations
@@ -162,6 +166,14 @@ def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) 
 
 
 # ----------------------------------------------------------------------------- host side
+def evaluated(boxes: types.Boxes) -> types.Boxes:
+  """Boxes (NumPy, any leading axes) masked to those the devkit evaluates: num_pts != 0
+  (num_pts None: all kept, nothing is known about the points)."""
+  if boxes.num_pts is None:
+    return boxes
+  return boxes.replace(mask=np.asarray(boxes.mask) & (np.asarray(boxes.num_pts) != 0))
+
+
 def blank_frame(calib, cam_to_ego, ego_to_global, timestamp: float, image_wh, input_hw,
                 down_ratio: int = 4, valid: bool = True) -> types.Frame:
   """A types.Frame without pixels or radar (NumPy leaves) for tracking ground truth.
@@ -216,7 +228,7 @@ def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
   Args:
     records: the sequence's samples in time order, objects with the fields of
       data.nuscenes_reader.SampleRecord (boxes, calib, cam_to_ego, ego_to_global, timestamp in
-      microseconds, image_size).
+      microseconds, image_size); only the `evaluated` boxes are fed.
     input_hw: (H, W) of the (blank) input images; num_frames: T >= len(records) (default: len).
     id_base: the camera's id block (tracking.camera_id_base); index_base: added to the frame
       index to key the noise (make it unique per sequence).
@@ -228,13 +240,14 @@ def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
   if n == 0 or t < n:
     raise ValueError(f'gt_scene: {n} records do not fit num_frames={num_frames}')
   t0 = records[0].timestamp
-  seen = last_seen([r.boxes for r in records], lookback)
+  boxes = [evaluated(r.boxes) for r in records]
+  seen = last_seen(boxes, lookback)
   frames, extras = [], []
   for f in range(t):
     r = records[min(f, n - 1)]
     frames.append(blank_frame(r.calib, r.cam_to_ego, r.ego_to_global, (r.timestamp - t0) * 1e-6,
                               r.image_size, input_hw, down_ratio, valid=f < n))
-    extras.append(GTInput(boxes=r.boxes, pre_boxes=seen[min(f, n - 1)],
+    extras.append(GTInput(boxes=boxes[min(f, n - 1)], pre_boxes=seen[min(f, n - 1)],
                           index=np.int32(index_base + f)))
   stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
   return tracking.Scene(frames=stack(frames), extra=stack(extras), id_base=np.int32(id_base))

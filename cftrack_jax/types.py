@@ -55,6 +55,8 @@ class Boxes:
   cls: [O] i32 in 0..9; attribute: [O] i32 in 0..7 or -1; track_id: [O] i32 (-1 padding),
     unique per scene (the instance's index in the scene).
   mask: [O] bool, True for real objects.
+  num_pts: [O] i32 lidar + radar points inside the annotation (the devkit evaluates only boxes
+    with some), -1 on padding; None for boxes that do not come from nuScenes annotations.
   """
   bbox: jax.Array
   center: jax.Array
@@ -69,6 +71,7 @@ class Boxes:
   attribute: jax.Array
   track_id: jax.Array
   mask: jax.Array
+  num_pts: jax.Array | None = None
 
 
 @struct.dataclass
@@ -209,4 +212,4 @@ def empty_boxes(max_objs: int) -> Boxes:
   return Boxes(
       bbox=f(o, 4), center=f(o, 2), location=f(o, 3), depth=f(o), dim=f(o, 3), rot_y=f(o),
       alpha=f(o), velocity=f(o, 3), velocity_mask=jnp.zeros((o,), bool), cls=i(o),
-      attribute=i(o), track_id=i(o), mask=jnp.zeros((o,), bool))
+      attribute=i(o), track_id=i(o), mask=jnp.zeros((o,), bool), num_pts=i(o))

@@ -12,6 +12,15 @@ padded with invalid copies), and each group is ONE call of the jitted, vmapped
   R/detection_results.json  nuScenes detection submission (10 classes, the per-frame detections)
   R/timing.json             ms/frame: network, fusion, association (+ decode and state update),
                             host I/O, and the compile time
+
+`--detections gt` replays the ground truth that the devkit evaluates (`annotated_boxes`): the
+annotations of the 10 classes in each camera's view, read from the dataset without CenterFusion's
+occlusion filter (a choice of training targets, which the cache's boxes follow), padded so that
+none is cut, and without the boxes that hold no lidar or radar point
+(gt_detections.evaluated). With no noise, `cftrack eval` then scores AMOTA 1 and AP 1 for every
+class present where the cameras tracked see every evaluated annotation and no object goes unseen
+for more than cfg.track.max_age frames (the devkit interpolates its ground truth over such gaps,
+a track coasts through max_age frames at most).
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ from cftrack_jax import inference
 from cftrack_jax import tracking
 from cftrack_jax import types
 from cftrack_jax.data import cache
+from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import pipeline
 from cftrack_jax.model import fusion
 from train import checkpoint as ckpt_lib
@@ -85,17 +95,57 @@ def group_scenes(seqs: list[pipeline.SequenceData], cameras) -> list[list[pipeli
   return groups
 
 
-def gt_extra(seq: pipeline.SequenceData, index_base: int) -> gt_detections.GTInput:
-  """The gt detector's per-frame inputs [T,...] of one sequence."""
+def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
+                    ) -> list[pipeline.SequenceData]:
+  """The sequences with their ground truth read afresh from cfg.dataroot's annotations.
+
+  Without the occlusion filter, and with O = the most boxes in any frame of the split when
+  that exceeds cfg.data.max_objs (so that none is cut). nusc: a loaded NuScenes (optional).
+  """
+  if nusc is None:
+    from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+    nusc = NuScenes(cfg.version, str(cfg.dataroot), verbose=False)
+
+  def read(max_objs):
+    opts = nuscenes_reader.ReaderOptions.from_config(cfg.data, occlusion_filter=False,
+                                                     max_objs=max_objs)
+    reader = nuscenes_reader.Reader(nusc, opts)
+    rows = [[reader.read_boxes(tok, s.camera, s.scene_name) for tok in s.sample_tokens]
+            for s in seqs]
+    most = max(int(b.mask.sum()) + st['truncated_boxes'] for r in rows for b, st in r)
+    return rows, most
+
+  max_objs = int(cfg.data.max_objs)
+  rows, most = read(max_objs)
+  if most > max_objs:
+    max_objs = most
+    rows, _ = read(max_objs)
+  empty, _ = nuscenes_reader.pad_boxes({'cls': []}, max_objs)
+  out = []
+  for seq, seq_rows in zip(seqs, rows):
+    boxes = [b for b, _ in seq_rows]
+    boxes += [empty] * (seq.frames.valid.shape[0] - len(boxes))
+    out.append(dataclasses.replace(seq, boxes=jax.tree.map(lambda *a: np.stack(a), *boxes)))
+  return out
+
+
+def gt_extra(seq: pipeline.SequenceData, index_base: int, lookback: int = 3
+             ) -> gt_detections.GTInput:
+  """The gt detector's per-frame inputs [T,...] of one sequence (its `evaluated` boxes).
+
+  lookback: how many frames back an object's last sighting is looked for (the tracker's
+  max_age + 1: a track that coasts max_age frames is met again where it was last seen).
+  """
+  boxes = gt_detections.evaluated(seq.boxes)
   t = seq.frames.valid.shape[0]
-  frames = [jax.tree.map(lambda x, f=f: np.asarray(x[f]), seq.boxes) for f in range(t)]
-  seen = gt_detections.last_seen(frames)
+  frames = [jax.tree.map(lambda x, f=f: np.asarray(x[f]), boxes) for f in range(t)]
+  seen = gt_detections.last_seen(frames, lookback)
   stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
-  return gt_detections.GTInput(boxes=seq.boxes, pre_boxes=stack(seen),
+  return gt_detections.GTInput(boxes=boxes, pre_boxes=stack(seen),
                                index=np.arange(index_base, index_base + t, dtype=np.int32))
 
 
-def scene_batch(groups, with_gt: bool, pad_to: int) -> tracking.Scene:
+def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3) -> tracking.Scene:
   """tracking.Scene with leaves [S,C,T,...] of up to pad_to scenes (invalid copies pad it)."""
   rows = []
   for g_idx, group in enumerate(groups + [groups[-1]] * (pad_to - len(groups))):
@@ -104,7 +154,7 @@ def scene_batch(groups, with_gt: bool, pad_to: int) -> tracking.Scene:
     for c, seq in enumerate(group):
       frames = seq.frames.replace(valid=np.zeros_like(seq.frames.valid)) if pad else seq.frames
       t = frames.valid.shape[0]
-      extra = gt_extra(seq, (g_idx * len(group) + c) * t) if with_gt else None
+      extra = gt_extra(seq, (g_idx * len(group) + c) * t, lookback) if with_gt else None
       cams.append(tracking.Scene(frames=frames, extra=extra,
                                  id_base=tracking.camera_id_base(c)))
     rows.append(jax.tree.map(lambda *a: np.stack(a), *cams))
@@ -139,7 +189,7 @@ def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bo
   compiled = None
   for b, start in enumerate(range(0, len(groups), scenes_per_batch)):
     chunk = groups[start:start + scenes_per_batch]
-    scenes = scene_batch(chunk, with_gt, scenes_per_batch)
+    scenes = scene_batch(chunk, with_gt, scenes_per_batch, lookback=track_cfg.max_age + 1)
     if extras is not None:
       scenes = scenes.replace(extra=extras[b])
     t0 = time.perf_counter()
@@ -243,9 +293,11 @@ def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> No
 
 def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = None,
           noise: str = '', split: str = 'mini_val', scenes_per_batch: int = 4,
-          source=None) -> dict:
+          source=None, nusc=None) -> dict:
   """Tracks `split`, writes results, recorded detections and timing into out_dir.
 
+  source: a cache or dataroot to read the frames from (default: the config's cache); nusc: a
+  loaded NuScenes of cfg.dataroot, used by --detections gt (default: loaded here).
   Returns timing.json's content.
   """
   if (checkpoint is None) == (detections is None):
@@ -254,6 +306,8 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   out_dir.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   seqs = load_split(cfg, split, source)
+  if detections == 'gt':
+    seqs = annotated_boxes(cfg, seqs, nusc)
   load_s = time.perf_counter() - t0
   extras = None
   if checkpoint:

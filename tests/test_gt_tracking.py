@@ -1,25 +1,130 @@
-"""Ground truth through the whole tracker on the real nuScenes fixture, scored by the devkit.
+"""Ground truth through the whole tracker and our export, scored by the devkit.
 
-Zero-noise ground truth -> gt_detections -> track_scenes -> export -> TrackingEval must give a
-perfect score: AMOTA 1 and no id switch. The devkit's ground truth is restricted to the boxes the
-camera was given (the fixture has CAM_FRONT only, the annotations cover 360 degrees), see
-eval/ablation_association.py.
+Zero-noise ground truth -> gt_detections -> track_scenes -> export -> the devkit's TrackingEval
+and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for every class present.
+
+* `cftrack track --detections gt` (eval/track.py, the command's own code path) on the synthetic
+  world and on the real fixture. The devkit's ground truth is restricted, here in the test, to
+  the annotations that the tracked camera sees by the devkit's own criterion (a box corner in
+  the image, BoxVisibility.ANY, as get_sample_data and our reader use it): both datasets hold
+  CAM_FRONT only, while the real annotations cover 360 degrees and the synthetic world gives
+  points to objects whose side alone is in view (a bus alongside, no corner in the image). The
+  restriction is made before the devkit builds (and interpolates) its tracks. Everything the
+  export writes is scored: a box the devkit does not evaluate would be a false positive.
+* The association ablation's path (eval/ablation_association.py) on the real fixture, with the
+  devkit's ground truth restricted to the boxes fed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import types as pytypes
 
 import numpy as np
 import pytest
+from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt
+from nuscenes.eval.detection.evaluate import DetectionEval
+from nuscenes.eval.tracking.data_classes import TrackingBox
+from nuscenes.eval.tracking.evaluate import TrackingEval
+from nuscenes.eval.tracking.loaders import create_tracks
+from nuscenes.utils.geometry_utils import BoxVisibility
 from pyquaternion import Quaternion
 
+from configs import synthetic_small
 from cftrack_jax import export
 from cftrack_jax import geometry
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
 from eval import ablation_association as ab
+from eval import track as track_lib
+from eval import validate
+
+SPLIT = 'mini_val'
+CAMERAS = ('CAM_FRONT',)
+
+
+# ----------------------------------------------------------------------------- cftrack track
+def camera_visible(nusc, tokens, cameras) -> set:
+  """(sample_token, translation) of the annotations that one of `cameras` sees (devkit: ANY)."""
+  keys = set()
+  for token in tokens:
+    sample = nusc.get('sample', token)
+    for cam in cameras:
+      _, boxes, _ = nusc.get_sample_data(sample['data'][cam], box_vis_level=BoxVisibility.ANY)
+      keys.update((token, tuple(nusc.get('sample_annotation', b.token)['translation']))
+                  for b in boxes)
+  return keys
+
+
+def restricted(boxes: EvalBoxes, keep: set) -> EvalBoxes:
+  out = EvalBoxes()
+  for token in boxes.sample_tokens:
+    out.add_boxes(token, [b for b in boxes[token] if (token, tuple(b.translation)) in keep])
+  return out
+
+
+def devkit_scores(nusc, results_dir, out_dir, keep: set):
+  """The devkit's TrackingEval and DetectionEval of results_dir, ground truth cut to `keep`.
+
+  Returns (serialised TrackingMetrics, serialised DetectionMetrics, the restricted detection
+  ground truth).
+  """
+  with contextlib.redirect_stdout(io.StringIO()):
+    cfg = config_factory('tracking_nips_2019')
+    ev = TrackingEval(cfg, str(results_dir / 'tracking_results.json'), SPLIT,
+                      str(out_dir / 'tracking'), nusc.version, nusc.dataroot, verbose=False)
+    gt = load_gt(nusc, SPLIT, TrackingBox, verbose=False)
+    gt = filter_eval_boxes(nusc, add_center_dist(nusc, gt), cfg.class_range, verbose=False)
+    ev.tracks_gt = create_tracks(restricted(gt, keep), nusc, SPLIT, gt=True)
+    tracking_metrics, _ = ev.evaluate()
+    det = DetectionEval(nusc, config_factory('detection_cvpr_2019'),
+                        str(results_dir / 'detection_results.json'), SPLIT,
+                        str(out_dir / 'detection'), verbose=False)
+    det.gt_boxes = restricted(det.gt_boxes, keep)
+    detection_metrics, _ = det.evaluate()
+  return tracking_metrics.serialize(), detection_metrics.serialize(), det.gt_boxes
+
+
+@pytest.fixture(scope='module', params=['synthetic', 'real'])
+def track_command(request, tmp_path_factory):
+  """`cftrack track --detections gt` on mini_val of one dataset, then the devkit's scores."""
+  root = request.getfixturevalue('synth_root' if request.param == 'synthetic' else 'real_root')
+  nusc = request.getfixturevalue('synth_nusc' if request.param == 'synthetic' else 'real_nusc')
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
+  cfg.cache_dir = str(tmp_path_factory.mktemp('cache'))
+  # The devkit interpolates its ground truth over the frames where an object has no point or
+  # is out of view; a track survives such a gap only for max_age frames. Longer than any
+  # sequence here: the test checks the replay and the export, not the coasting policy.
+  cfg.track.max_age = 50
+  cfg.track.num_slots = 96
+  out = tmp_path_factory.mktemp(f'gt_{request.param}')
+  track_lib.track(cfg, out, detections='gt', split=SPLIT, nusc=nusc)
+  keep = camera_visible(nusc, validate.split_sample_tokens(nusc, SPLIT), CAMERAS)
+  return request.param, devkit_scores(nusc, out, out / 'devkit', keep)
+
+
+def test_track_command_ground_truth_scores_perfectly(track_command):
+  name, (trk, det, gt) = track_command
+  present = {b.detection_name for b in gt.all}
+  assert len(gt.all) > (200 if name == 'real' else 60) and len(present) >= 4
+  assert trk['amota'] == pytest.approx(1.0, abs=1e-6)
+  assert trk['recall'] == pytest.approx(1.0, abs=1e-6)
+  assert trk['ids'] == 0 and trk['frag'] == 0
+  # Perfect detections: AP 1 for each class present; the devkit gives an absent class AP 0.
+  aps = {c: np.mean(list(d.values())) for c, d in det['label_aps'].items()}
+  assert {c for c, ap in aps.items() if ap == pytest.approx(1.0, abs=1e-6)} == present
+  assert all(aps[c] == 0.0 for c in set(aps) - present)
+  assert det['mean_ap'] == pytest.approx(len(present) / len(aps), abs=1e-6)
+  if len(present) == len(aps):
+    assert det['mean_ap'] == pytest.approx(1.0, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- the ablation's path
 
 
 @pytest.fixture(scope='module')

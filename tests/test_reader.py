@@ -1,5 +1,8 @@
 """The nuScenes reader against the devkit's own functions on the real fixture (scene-0916)."""
 
+import json
+import pathlib
+
 import numpy as np
 import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
@@ -144,7 +147,47 @@ def test_boxes_agree_with_devkit_get_sample_data(real_nusc, records):
       assert abs(np.sin(alpha - r.boxes.alpha[i])) < 1e-4 and np.cos(alpha - r.boxes.alpha[i]) > 0
       att = [real_nusc.get('attribute', t)['name'] for t in ann['attribute_tokens']]
       assert r.boxes.attribute[i] == (types.ATTRIBUTES.index(att[0]) if att else -1)
+      assert r.boxes.num_pts[i] == ann['num_lidar_pts'] + ann['num_radar_pts']
   assert checked > 30
+  assert np.all(r.boxes.num_pts[~r.boxes.mask] == -1)
+
+
+def test_read_boxes_is_read_without_the_sensors(real_nusc, records):
+  reader = R.Reader(real_nusc, OPTS)
+  for r in records[::20]:
+    boxes, stats = reader.read_boxes(r.sample_token, CAM, r.scene_name)
+    for name in R.BOX_LAYOUT:
+      np.testing.assert_array_equal(getattr(boxes, name), getattr(r.boxes, name), err_msg=name)
+    assert stats == {k: r.stats[k] for k in ('occluded', 'truncated_boxes')}
+  # Zero-point annotations exist in the view (the devkit does not evaluate them).
+  assert any(((x.boxes.num_pts == 0) & x.boxes.mask).any() for x in records)
+
+
+def test_cache_keeps_the_boxes_and_rebuilds_an_older_format(real_nusc, real_root, records,
+                                                            tmp_path):
+  from cftrack_jax.data import convert  # pylint: disable=g-import-not-at-top
+  r = records[5]
+  back = convert.from_arrays(convert.record_arrays(r, np.zeros(4, np.uint8)))['boxes']
+  for name in R.BOX_LAYOUT:
+    np.testing.assert_array_equal(getattr(back, name), getattr(r.boxes, name), err_msg=name)
+  data = dict(radar_sweeps=1, max_pc_dist=60.0, max_pc=8, pc_z_offset=0.0, max_objs=64)
+  scene = real_nusc.scene[0]['name']
+  convert.convert(str(real_root), 'v1.0-mini', tmp_path, (CAM,), data, progress=False,
+                  nusc=real_nusc, scene_names=[scene])
+  meta = tmp_path / convert.META
+  old = dict(json.loads(meta.read_text()), format=convert.CACHE_FORMAT - 1)
+  meta.write_text(json.dumps(old))
+  with pytest.raises(R.DataError, match='run `cftrack convert` again'):
+    convert.read_index(tmp_path)
+  (tmp_path / 'notes.txt').write_text('not the cache\'s')
+  stats = convert.convert(str(real_root), 'v1.0-mini', tmp_path, (CAM,), data, progress=False,
+                          nusc=real_nusc, scene_names=[scene])
+  assert stats['samples_written'] == 41 and stats['old_format_files_removed'] == 43
+  assert json.loads(meta.read_text())['format'] == convert.CACHE_FORMAT
+  assert (tmp_path / 'notes.txt').exists()
+  (seq,) = convert.read_index(tmp_path)
+  rec = convert.load_record(pathlib.Path(seq['dir']) / seq['frames'][0]['file'])
+  assert rec['boxes'].num_pts.shape == (64,)
 
 
 def test_track_ids_follow_instances(real_nusc, records):

@@ -185,7 +185,7 @@ def test_nan_stop_names_step_tokens_and_term(tmp_path):
   with pytest.raises(trainer.NonFiniteError) as err:
     trainer.train(cfg, tmp_path, toy_task.make_task(cfg))
   text = str(err.value)
-  assert 'step 3' in text and "'toy-0-2-0'" in text  # the batch of step 3 has index 2
+  assert 'step 3' in text and "'toy-8'" in text  # step 3's batch (index 2) starts at example 8
   assert 'mse=nan' in text and 'l2=' not in text
   assert _steps(tmp_path) == []  # nothing was saved past the bad step
 
@@ -201,7 +201,7 @@ def test_nan_skip_skips_and_counts(tmp_path):
 
 def test_bad_batch_is_a_clear_error(tmp_path):
   cfg = _config('toy.bad_step=2')
-  with pytest.raises(trainer.DataError, match=r"step 2 .*toy-0-1-0.*\['image'\] is float32"
+  with pytest.raises(trainer.DataError, match=r"step 2 .*toy-4.*\['image'\] is float32"
                      r"\[4, 4, 8, 3\], expected float32\[4, 8, 8, 3\]"):
     trainer.train(cfg, tmp_path, toy_task.make_task(cfg))
 

@@ -2,9 +2,10 @@
 
 The model is conv -> BatchNorm -> relu -> global mean -> dense (plus a 'extra' dense layer when
 config.toy.extra is set, for init_from); the target is a fixed linear function of the per-channel
-image means, so the loss goes down. Batches are a deterministic function of (seed, shard, index):
-the iterator's whole state is the index of the next batch, exactly the get_state / set_state
-contract of grain's iterators.
+image means, so the loss goes down. Every example is a deterministic function of (seed, example
+index), and host h of H reads examples [b B + h B / H, b B + (h + 1) B / H) of global batch b, so
+the global batches are the same however many hosts split them. The iterator's whole state is the
+index of the next batch, exactly the get_state / set_state contract of grain's iterators.
 
 Also a config file (get_config: configs/synthetic_small.py plus a `toy` group) and a command line
 entry for subprocess runs:
@@ -63,19 +64,28 @@ class ToyNet(nn.Module):
     return nn.Dense(1, name='head')(x)[:, 0]
 
 
-def make_batch(seed: int, shard: int, index: int, size: int) -> dict:
-  rng = np.random.default_rng([seed, shard, index])
-  image = rng.normal(size=(size, *IMAGE)).astype(np.float32)
-  target = (image.mean(axis=(1, 2)) @ np.array([1.0, -2.0, 0.5], np.float32)).astype(np.float32)
-  tokens = np.array([f'toy-{shard}-{index}-{j}' for j in range(size)])
-  return {'image': image, 'target': target, 'sample_tokens': tokens}
+def make_batch(seed: int, first: int, size: int) -> dict:
+  """Examples first .. first + size - 1 as one batch."""
+  images, targets = [], []
+  for e in range(first, first + size):
+    image = np.random.default_rng([seed, e]).normal(size=IMAGE).astype(np.float32)
+    images.append(image)
+    targets.append(image.mean(axis=(0, 1)) @ np.array([1.0, -2.0, 0.5], np.float32))
+  tokens = np.array([f'toy-{e}' for e in range(first, first + size)])
+  return {'image': np.stack(images), 'target': np.asarray(targets, np.float32),
+          'sample_tokens': tokens}
+
+
+def host_first(batch_index: int, global_batch: int, shard_index: int, shard_count: int) -> int:
+  """The first example of this host's part of global batch `batch_index`."""
+  return batch_index * global_batch + shard_index * (global_batch // shard_count)
 
 
 class ToyIterator:
   """Endless deterministic batches; state = {'index': next batch index}."""
 
   def __init__(self, cfg, shard_index: int, shard_count: int, seed: int):
-    self.cfg, self.shard, self.seed = cfg, shard_index, seed
+    self.cfg, self.shard, self.count, self.seed = cfg, shard_index, shard_count, seed
     self.size = cfg.batch_size // shard_count
     self.index = 0
 
@@ -83,7 +93,8 @@ class ToyIterator:
     return self
 
   def __next__(self) -> dict:
-    batch = make_batch(self.seed, self.shard, self.index, self.size)
+    first = host_first(self.index, self.cfg.batch_size, self.shard, self.count)
+    batch = make_batch(self.seed, first, self.size)
     self.index += 1
     if self.index == self.cfg.toy.nan_step:  # the batch of step nan_step (steps count from 1)
       batch['target'][0] = np.nan
@@ -113,7 +124,7 @@ class ToySource:
     return f'ToySource(seed={self.seed}, size={self.size})'
 
   def __getitem__(self, i: int) -> dict:
-    return {k: v[0] for k, v in make_batch(self.seed, 0, int(i), 1).items()}
+    return {k: v[0] for k, v in make_batch(self.seed, int(i), 1).items()}
 
 
 def make_grain_iter(cfg, shard_index: int, shard_count: int, seed: int):
@@ -154,7 +165,10 @@ def model_fns(extra: bool):
 
 
 def make_val_batches(cfg) -> list[dict]:
-  return [make_batch(cfg.seed + 1000, 0, i, cfg.batch_size) for i in range(cfg.toy.val_batches)]
+  """This host's parts of the validation batches."""
+  host, hosts = jax.process_index(), jax.process_count()
+  return [make_batch(cfg.seed + 1000, host_first(i, cfg.batch_size, host, hosts),
+                     cfg.batch_size // hosts) for i in range(cfg.toy.val_batches)]
 
 
 def make_task(cfg: ml_collections.ConfigDict) -> trainer.Task:

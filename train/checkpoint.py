@@ -98,9 +98,17 @@ class Checkpointer:
     return ocp.args.Composite(state=ocp.args.StandardSave(state.checkpoint_tree()),
                               data=ocp.args.JsonSave(data))
 
+  def _finish_other(self, manager: ocp.CheckpointManager) -> None:
+    """Multi-host: lets `manager` finish its save before the other one starts. Orbax's two
+    managers use the same cross-host barrier names, so the end of one's asynchronous save and
+    the start of the other's would collide ("Barrier ... is already ongoing") and hang the job."""
+    if jax.process_count() > 1:
+      manager.wait_until_finished()
+
   def save(self, state: TrainState, data_state: Any, step: int) -> None:
     """Saves (asynchronously) unless this step is already saved."""
     if self.last.latest_step() != step:
+      self._finish_other(self.best)
       self.last.save(step, args=self._args(state, data_state, step), force=True)
 
   def save_best(self, state: TrainState, data_state: Any, step: int,
@@ -109,6 +117,7 @@ class Checkpointer:
       raise CheckpointError(f'train.best_metric={self.best_metric!r} is not among the '
                             f'validation metrics {sorted(metrics)}')
     if self.best.latest_step() != step:
+      self._finish_other(self.last)
       self.best.save(step, args=self._args(state, data_state, step), force=True,
                      metrics={k: float(v) for k, v in metrics.items()})
 

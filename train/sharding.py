@@ -17,6 +17,7 @@ import os
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 ENV_COORDINATOR = 'CFTRACK_COORDINATOR'
@@ -49,6 +50,14 @@ def initialize_distributed(coordinator: str | None = None, num_processes: int | 
   jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
                              process_id=process_id)
   return True
+
+
+def all_hosts_agree(flag: bool) -> bool:
+  """Host 0's `flag` on every host (a broadcast when there are several), for decisions that
+  must not differ between hosts, e.g. stopping on a time limit each host measures itself."""
+  if jax.process_count() == 1:
+    return bool(flag)
+  return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag, np.bool_)))
 
 
 def make_mesh() -> Mesh:

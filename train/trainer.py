@@ -405,7 +405,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
       pending.add(step, m, tokens)
       reporter.advance()
 
-      out_of_time = bool(max_s) and time.perf_counter() - t_start > max_s
+      out_of_time = bool(max_s) and sharding.all_hosts_agree(
+          time.perf_counter() - t_start > max_s)
       last = step == total_steps or out_of_time
       do_ckpt = step % tcfg.checkpoint_every == 0 or last
       do_eval = bool(val_batches) and (last or (tcfg.eval_every and step % tcfg.eval_every == 0))

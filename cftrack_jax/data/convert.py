@@ -8,7 +8,9 @@ Layout (one small file per (sample, camera), never one giant JSON):
 
 Each .npz is written to a temporary name and `os.replace`d into place, so a killed run loses only
 the sample in flight, and a second run skips every finished file. The index of a sequence is the
-pipeline's proof that the sequence is complete.
+pipeline's proof that the sequence is complete. meta.json records CACHE_FORMAT, the layout of the
+files (format 2 added the boxes' `num_pts`): a cache of another format is refused by the readers
+and converted afresh by `convert`.
 
   cftrack convert --dataroot D --version v1.0-mini --out CACHE --cameras CAM_FRONT \
       --config configs/synthetic_small.py
@@ -30,7 +32,7 @@ from cftrack_jax import types
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data.nuscenes_reader import DataError
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2   # bump when the files' content changes: older caches are rebuilt
 META = 'meta.json'
 INDEX = 'index.json'
 STALE_TMP_S = 600   # temporary files older than this are left-overs of a killed run
@@ -150,6 +152,10 @@ def read_index(cache: str | os.PathLike) -> list[dict]:
   cache = pathlib.Path(cache)
   if not (cache / META).exists():
     raise DataError(str(cache), META, 'not a cftrack cache (run `cftrack convert` first)')
+  found = json.loads((cache / META).read_text()).get('format')
+  if found != CACHE_FORMAT:
+    raise DataError(str(cache / META), 'format', f'cache format {found}, this cftrack reads '
+                    f'{CACHE_FORMAT}: run `cftrack convert` again (it rebuilds the cache)')
   out = []
   for index in sorted(cache.glob(f'*/*/{INDEX}')):
     seq = json.loads(index.read_text())
@@ -159,9 +165,22 @@ def read_index(cache: str | os.PathLike) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- conversion
-def _check_meta(out: pathlib.Path, version: str, opts: nuscenes_reader.ReaderOptions) -> None:
+def _remove_cache_files(out: pathlib.Path) -> int:
+  """Deletes a cache's own files (meta, indexes, samples; nothing else); returns the count."""
+  files = [out / META] + list(out.glob(f'*/*/{INDEX}')) + list(out.glob('*/*/[0-9]*_*.npz'))
+  for f in files:
+    f.unlink(missing_ok=True)
+  return len(files)
+
+
+def _check_meta(out: pathlib.Path, version: str, opts: nuscenes_reader.ReaderOptions) -> int:
+  """Writes meta.json, or checks the existing one. The files of a cache of another format are
+  deleted (nothing in them can be reused); returns their number."""
   meta = dict(format=CACHE_FORMAT, version=version, reader=dataclasses.asdict(opts))
   path = out / META
+  removed = 0
+  if path.exists() and json.loads(path.read_text()).get('format') != CACHE_FORMAT:
+    removed = _remove_cache_files(out)
   if path.exists():
     old = json.loads(path.read_text())
     if old != meta:
@@ -169,6 +188,7 @@ def _check_meta(out: pathlib.Path, version: str, opts: nuscenes_reader.ReaderOpt
                       'convert into another folder')
   else:
     write_json_atomic(path, meta)
+  return removed
 
 
 def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequence[str],
@@ -181,7 +201,8 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
     data_cfg: cfg.data (radar_sweeps, max_pc_dist, max_pc, pc_z_offset, max_objs);
     scene_names: restrict to these scenes; nusc: an already loaded NuScenes (optional).
   Returns:
-    stats: samples_written, samples_skipped, sequences, seconds, samples_per_s and the summed
+    stats: samples_written, samples_skipped, sequences, old_format_files_removed (a cache of
+    another CACHE_FORMAT is rebuilt), seconds, samples_per_s and the summed
     reader counts (nan_radar, truncated_radar, occluded, truncated_boxes, missing_radars).
   """
   from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
@@ -195,9 +216,10 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
   reader = nuscenes_reader.Reader(nusc, opts)
   out = pathlib.Path(out)
   out.mkdir(parents=True, exist_ok=True)
-  _check_meta(out, version, opts)
+  removed = _check_meta(out, version, opts)
   seqs = reader.sequences(cameras, scene_names)
-  stats = dict(samples_written=0, samples_skipped=0, sequences=len(seqs))
+  stats = dict(samples_written=0, samples_skipped=0, sequences=len(seqs),
+               old_format_files_removed=removed)
   bar = tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample', disable=not progress,
              desc='convert')
   for seq in seqs:

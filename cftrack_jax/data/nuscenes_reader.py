@@ -12,7 +12,9 @@ a `SampleRecord` of NumPy arrays:
   [vx_comp, vy_comp, 0] rotated by the rotation part of the same chain; kept when
   depth <= max_pc_dist and 1 < u < W-1, 1 < v < H-1; sorted by depth, padded to max_pc;
 * the ground truth as `types.Boxes` (NumPy leaves, padded to max_objs) in the camera frame,
-  from `nusc.get_sample_data(..., BoxVisibility.ANY)`, plus CenterFusion's occlusion filter.
+  from `nusc.get_sample_data(..., BoxVisibility.ANY)`, with each annotation's lidar + radar point
+  count (`num_pts`), plus CenterFusion's occlusion filter (`occlusion_filter`: a choice of
+  training targets; `Reader.read_boxes` gives the boxes alone, e.g. unfiltered for evaluation).
 
 Everything goes through the devkit's API (get_sample_data, box_velocity, RadarPointCloud,
 view_points, transform_matrix); the only file parsing here is a header check that turns a truncated
@@ -236,7 +238,7 @@ BOX_LAYOUT = {
     'dim': ((3,), np.float32, 0), 'rot_y': ((), np.float32, 0), 'alpha': ((), np.float32, 0),
     'velocity': ((3,), np.float32, 0), 'velocity_mask': ((), bool, False),
     'cls': ((), np.int32, -1), 'attribute': ((), np.int32, -1), 'track_id': ((), np.int32, -1),
-    'mask': ((), bool, False)}
+    'mask': ((), bool, False), 'num_pts': ((), np.int32, -1)}
 
 
 def pad_boxes(fields: dict, max_objs: int) -> tuple[types.Boxes, int]:
@@ -283,7 +285,8 @@ def boxes_in_camera(nusc, sample: dict, camera: str, calib: np.ndarray, size: tu
         velocity=np.nan_to_num(v_cam), velocity_mask=bool(np.isfinite(v_cam).all()),
         cls=types.DETECTION_CLASSES.index(name),
         attribute=types.ATTRIBUTES.index(att) if att in types.ATTRIBUTES else -1,
-        track_id=track_ids[ann['instance_token']]))
+        track_id=track_ids[ann['instance_token']],
+        num_pts=ann['num_lidar_pts'] + ann['num_radar_pts']))
   fields = {k: np.array([r[k] for r in rows]) for k in rows[0]} if rows else {'cls': []}
   stats = dict(occluded=0)
   if rows and opts.occlusion_filter:
@@ -368,22 +371,36 @@ class Reader:
     for i, token in enumerate(seq.sample_tokens):
       yield self.read(token, seq.camera, seq.scene_name, i)
 
-  def read(self, sample_token: str, camera: str, scene_name: str, frame_index: int
-           ) -> SampleRecord:
-    nusc, opts = self.nusc, self.opts
-    sample = nusc.get('sample', sample_token)
+  def _camera(self, sample: dict, camera: str):
+    """(image_path, size (W, H), calib [3,4] f64, cam_to_ego, ego_to_global) of a sample."""
+    nusc = self.nusc
     sd = nusc.get('sample_data', sample['data'][camera])
     cs = nusc.get('calibrated_sensor', sd['calibrated_sensor_token'])
     pose = nusc.get('ego_pose', sd['ego_pose_token'])
     image_path = os.path.join(nusc.dataroot, sd['filename'])
-    if not os.path.isfile(image_path):
-      raise DataError(image_path, 'file', 'missing camera image')
     size = (int(sd['width']), int(sd['height']))
     k = np.asarray(cs['camera_intrinsic'], np.float64)
     if k.shape != (3, 3) or not np.isfinite(k).all():
       raise DataError(image_path, 'calibrated_sensor.camera_intrinsic', f'invalid value {k}')
     calib = np.concatenate([k, np.zeros((3, 1))], 1)
-    cam_to_ego, ego_to_global = _pose_matrix(cs), _pose_matrix(pose)
+    return image_path, size, calib, _pose_matrix(cs), _pose_matrix(pose)
+
+  def read_boxes(self, sample_token: str, camera: str, scene_name: str
+                 ) -> tuple[types.Boxes, dict]:
+    """The ground-truth Boxes of one (sample, camera) alone (no image or radar is read)."""
+    sample = self.nusc.get('sample', sample_token)
+    _, size, calib, cam_to_ego, ego_to_global = self._camera(sample, camera)
+    return boxes_in_camera(self.nusc, sample, camera, calib, size, ego_to_global @ cam_to_ego,
+                           self.track_ids(scene_name), self.opts)
+
+  def read(self, sample_token: str, camera: str, scene_name: str, frame_index: int
+           ) -> SampleRecord:
+    nusc, opts = self.nusc, self.opts
+    sample = nusc.get('sample', sample_token)
+    sd = nusc.get('sample_data', sample['data'][camera])
+    image_path, size, calib, cam_to_ego, ego_to_global = self._camera(sample, camera)
+    if not os.path.isfile(image_path):
+      raise DataError(image_path, 'file', 'missing camera image')
     radar, radar_mask, stats = radar_in_camera(nusc, sample, camera, opts)
     boxes, box_stats = boxes_in_camera(nusc, sample, camera, calib, size,
                                        ego_to_global @ cam_to_ego, self.track_ids(scene_name),
