@@ -93,7 +93,7 @@ def get_config() -> ml_collections.ConfigDict:
   # Weights/coasting chosen on synthetic mini_train: python -m eval.ablation_association --study
   t.alpha = 1.0                      # px^-2
   t.beta = 0.0                       # m^-2
-  t.delta = 4.0                      # (m/s)^-2
+  t.delta = 16.0                     # (m/s)^-2
   t.gate = 'area'                    # 'area' (CenterTrack) or 'radius'
   t.radius = 0.0
   t.new_thresh = 0.3

@@ -1,8 +1,14 @@
 """Association ablation on perturbed ground truth: which cost terms buy AMOTA / fewer id switches.
 
-Ground-truth boxes of each (scene, camera) sequence (data.nuscenes_reader) go through
-gt_detections (noise) -> tracking.track_scenes (one jitted scan per sequence, vmapped) ->
-export -> the devkit's TrackingEval, once per cost variant:
+The ground truth goes through the path of `cftrack track --detections gt` (eval/track.py):
+`load_split` reads each (scene, camera) sequence of the split from the dataroot,
+`annotated_boxes` reads its boxes afresh without CenterFusion's occlusion filter (a choice of
+training targets) and with room for every box, and `scene_batch` feeds the boxes the devkit
+evaluates (gt_detections.evaluated: none without a lidar or radar point), with each object's
+last sighting looked up max_age + 1 frames back (a track that coasted max_age frames is met where
+it was last seen). Then gt_detections (noise) -> tracking.track_scenes (one jitted scan per
+sequence, vmapped) -> `write_results` (the command's export) -> the devkit, once per cost
+variant:
 
   pixel           alpha only (CenterTrack's greedy)
   pixel_depth     + beta * depth^2
@@ -13,8 +19,7 @@ export -> the devkit's TrackingEval, once per cost variant:
 Evaluation is restricted to what the cameras were given: the devkit's ground truth is cut to
 the (sample, instance) pairs fed to the tracker before the devkit builds (and interpolates) its
 tracks (`evaluate_tracking(restrict=...)`), because the fixtures hold fewer cameras than the 360
-degree annotations cover (the real fixture has CAM_FRONT only). Ground-truth boxes without lidar
-or radar points, which the devkit drops from its ground truth, are not fed either.
+degree annotations cover (the real fixture has CAM_FRONT only).
 
 `--study` (issue 4, docs/association_study.md) chooses the default weights instead: a search
 over beta, delta, max_age and propagate on synthetic mini_train only (AMOTA, ties by IDS), then
@@ -42,10 +47,12 @@ from typing import Mapping, Sequence
 import jax
 import numpy as np
 
+from configs import synthetic_small
 from cftrack_jax import export
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax.data import nuscenes_reader
+from eval import track as track_lib
 
 # name -> (beta, delta, matcher) on top of alpha = 1 (weights in px^-2, m^-2, (m/s)^-2).
 VARIANTS = {
@@ -57,67 +64,104 @@ VARIANTS = {
 }
 
 
-def load_sequences(nusc, cameras: Sequence[str], scene_names=None, max_objs: int = 64):
-  """[(SequenceInfo, [SampleRecord])] with the boxes the devkit would evaluate.
+@dataclasses.dataclass
+class EvalSet:
+  """One split of one dataset, loaded once.
 
-  Boxes of annotations with no lidar and no radar point are masked out (the devkit's
-  filter_eval_boxes removes them from the ground truth).
+  cfg: the experiment config the sequences were read with (eval/track.py's inputs);
+  sequences: pipeline.SequenceData with the `annotated_boxes`; groups: them per scene
+  (track_lib.group_scenes); restrict: the (sample, instance) pairs fed to the tracker; tracks_gt:
+  the devkit's ground-truth tracks restricted to them (`evaluate_tracking(restrict=...)`), built
+  once so that each tracker run costs only its own predictions' conversion and accumulation.
   """
-  reader = nuscenes_reader.Reader(nusc, nuscenes_reader.ReaderOptions(max_objs=max_objs, max_pc=8))
-  out = []
-  for seq in reader.sequences(cameras, scene_names):
-    inv = {v: k for k, v in reader._track_ids(seq.scene_name).items()}  # pylint: disable=protected-access
-    records = []
-    for rec in reader.read_sequence(seq):
-      anns = {}
-      for tok in nusc.get('sample', rec.sample_token)['anns']:
-        a = nusc.get('sample_annotation', tok)
-        anns[a['instance_token']] = a['num_lidar_pts'] + a['num_radar_pts']
-      b = rec.boxes
-      pts = np.array([anns.get(inv.get(int(t)), 0) for t in b.track_id])
-      rec.boxes = b.replace(mask=b.mask & (pts > 0))
-      records.append(rec)
-    out.append((seq, records))
-  return out
+  name: str
+  nusc: object
+  eval_set: str
+  cfg: object
+  sequences: list
+  groups: list
+  restrict: set
+  tracks_gt: dict
+  scenes: dict = dataclasses.field(default_factory=dict)   # lookback -> scene_batch (memo)
+
+  @property
+  def cameras(self) -> tuple:
+    return tuple(self.cfg.data.cameras)
+
+
+def data_config(nusc, cameras: Sequence[str]):
+  """`cftrack track`'s default config (configs/synthetic_small.py) on nusc's dataroot, cameras."""
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(nusc.dataroot), str(nusc.version)
+  cfg.data.cameras = tuple(cameras)
+  return cfg
 
 
 def fed_pairs(sequences, instance_of) -> set[tuple[str, str]]:
-  """(sample_token, instance_token) of every box given to the tracker."""
+  """(sample_token, instance_token) of every box given to the tracker (the `evaluated` boxes
+  of pipeline.SequenceData); instance_of(scene_name): {track_id: instance_token}."""
   pairs = set()
-  for seq, records in sequences:
+  for seq in sequences:
     inv = instance_of(seq.scene_name)
-    for rec in records:
-      for tid in rec.boxes.track_id[rec.boxes.mask]:
-        pairs.add((rec.sample_token, inv[int(tid)]))
+    boxes = gt_detections.evaluated(seq.boxes)
+    for f, token in enumerate(seq.sample_tokens):
+      pairs.update((token, inv[int(t)]) for t in boxes.track_id[f][boxes.mask[f]])
   return pairs
 
 
-def track_sequences(sequences, cfg_track: tracking.TrackConfig, noise: gt_detections.Noise,
-                    input_hw=(128, 224), cameras: Sequence[str] = (), lookback: int = 3):
-  """Runs every sequence through track_scenes_jit; returns per-sequence FrameOutput (NumPy)."""
-  t = max(len(r) for _, r in sequences)
-  scenes = []
-  for n, (seq, records) in enumerate(sequences):
-    cam = list(cameras).index(seq.camera) if seq.camera in cameras else 0
-    scenes.append(gt_detections.gt_scene(records, input_hw, num_frames=t,
-                                         id_base=int(tracking.camera_id_base(cam)),
-                                         index_base=n * 100_000, lookback=lookback))
-  batch = jax.tree.map(lambda *xs: np.stack(xs)[:, None], *scenes)     # [S, C=1, ...]
-  _, out = tracking.track_scenes_jit(gt_detections.detect, noise, batch, cfg_track)
-  out = jax.device_get(out)
-  return [jax.tree.map(lambda x, i=i: x[i, 0], out) for i in range(len(scenes))]
+def prepare(name: str, nusc, eval_set: str, cameras: Sequence[str] | None = None,
+            cfg=None) -> EvalSet:
+  """Loads the sequences of `eval_set` present in nusc as `cftrack track --detections gt` does
+  (track_lib.load_split from the dataroot, then track_lib.annotated_boxes) and the restricted
+  devkit ground truth. cameras: default every camera channel of nusc; cfg: default
+  `data_config(nusc, cameras)`."""
+  from nuscenes.eval.common.config import config_factory  # pylint: disable=g-import-not-at-top
+  from nuscenes.eval.common.data_classes import EvalBoxes  # pylint: disable=g-import-not-at-top
+  from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt  # pylint: disable=g-import-not-at-top
+  from nuscenes.eval.tracking.data_classes import TrackingBox  # pylint: disable=g-import-not-at-top
+  from nuscenes.eval.tracking.loaders import create_tracks  # pylint: disable=g-import-not-at-top
+  from nuscenes.utils.splits import create_splits_scenes  # pylint: disable=g-import-not-at-top
+  if cameras is None:
+    cameras = sorted({sd['channel'] for sd in nusc.sample_data if sd['channel'].startswith('CAM')})
+  split = set(create_splits_scenes()[eval_set])
+  if not split & {s['name'] for s in nusc.scene}:
+    raise ValueError(f'{nusc.dataroot}: scene.name: no scene of split {eval_set!r} in the dataset')
+  cfg = data_config(nusc, cameras) if cfg is None else cfg
+  with contextlib.redirect_stdout(io.StringIO()):
+    seqs = track_lib.load_split(cfg, eval_set, source=cfg.dataroot)
+  seqs = track_lib.annotated_boxes(cfg, seqs, nusc)
+  reader = nuscenes_reader.Reader(nusc)
+  restrict = fed_pairs(seqs, lambda s: {v: k for k, v in reader.track_ids(s).items()})
+  dcfg = config_factory('tracking_nips_2019')
+  with contextlib.redirect_stdout(io.StringIO()):
+    gt = load_gt(nusc, eval_set, TrackingBox, verbose=False)
+    gt = filter_eval_boxes(nusc, add_center_dist(nusc, gt), dcfg.class_range, verbose=False)
+    kept = EvalBoxes()
+    for token in gt.sample_tokens:
+      kept.add_boxes(token, [b for b in gt[token] if (token, b.tracking_id) in restrict])
+    tracks_gt = create_tracks(kept, nusc, eval_set, gt=True)
+  groups = track_lib.group_scenes(seqs, tuple(cfg.data.cameras))
+  return EvalSet(name, nusc, eval_set, cfg, seqs, groups, restrict, tracks_gt)
 
 
-def tracking_results(sequences, outputs, all_sample_tokens) -> dict:
-  """The nuScenes tracking results dict of the tracked sequences."""
-  per_seq = []
-  for (_, records), out in zip(sequences, outputs):
-    t = len(records)
-    cut = jax.tree.map(lambda x: x[:t], out)
-    per_seq.append(export.sequence_boxes(
-        cut, np.stack([r.cam_to_ego for r in records]),
-        np.stack([r.ego_to_global for r in records]), [r.sample_token for r in records]))
-  return export.results_dict(per_seq, all_sample_tokens)
+def track_results(es: EvalSet, cfg_track: tracking.TrackConfig,
+                  noise: gt_detections.Noise) -> dict:
+  """The nuScenes tracking results dict of `es` tracked on perturbed ground truth.
+
+  track_lib.track_split's steps with all scenes in one batch: scene_batch (the gt inputs, look-back
+  max_age + 1), the jitted scan (tracking.track_scenes_jit, compiled once per static config, not
+  once per call), then the command's write_results, read back.
+  """
+  lookback = int(cfg_track.max_age) + 1
+  if lookback not in es.scenes:
+    es.scenes[lookback] = track_lib.scene_batch(es.groups, True, len(es.groups), lookback)
+  _, (out, dets) = tracking.track_scenes_jit(gt_detections.detect, noise, es.scenes[lookback],
+                                             cfg_track, return_detections=True)
+  out, dets = jax.device_get((out, dets))
+  with tempfile.TemporaryDirectory() as tmp:
+    track_lib.write_results([(es.groups, out, dets)], es.sequences, tmp, kinds=('tracking',))
+    with open(os.path.join(tmp, 'tracking_results.json')) as f:
+      return json.load(f)
 
 
 def evaluate_tracking(results: dict, dataroot, version: str, eval_set: str, out_dir,
@@ -157,25 +201,17 @@ def evaluate_tracking(results: dict, dataroot, version: str, eval_set: str, out_
 
 def ablation(nusc, dataroot, version: str, eval_set: str, cameras: Sequence[str], out_dir,
              noise: Mapping[str, float], variants: Mapping[str, tuple] = VARIANTS,
-             base: Mapping | None = None, scene_names=None) -> dict:
+             base: Mapping | None = None) -> dict:
   """AMOTA / IDS / MOTA per association variant on perturbed ground truth of one dataset."""
-  from nuscenes.utils.splits import create_splits_scenes  # pylint: disable=g-import-not-at-top
-  split = set(create_splits_scenes()[eval_set])
-  seqs = load_sequences(nusc, cameras, sorted(split) if scene_names is None else scene_names)
-  reader = nuscenes_reader.Reader(nusc)
-  restrict = fed_pairs(seqs, lambda s: {v: k for k, v in reader._track_ids(s).items()})  # pylint: disable=protected-access
-  tokens = [s['token'] for s in nusc.sample
-            if nusc.get('scene', s['scene_token'])['name'] in split]
+  es = prepare(eval_set, nusc, eval_set, cameras)
   kw = dict(num_slots=96, max_age=2, propagate=True, new_thresh=0.3, track_thresh=0.1)
   kw.update(base or {})
   nz = gt_detections.Noise.create(**noise)
   report = {}
   for name, (beta, delta, matcher) in variants.items():
     cfg = tracking.TrackConfig.from_config({}, beta=beta, delta=delta, matcher=matcher, **kw)
-    outs = track_sequences(seqs, cfg, nz, cameras=cameras)
-    res = tracking_results(seqs, outs, tokens)
-    m = evaluate_tracking(res, dataroot, version, eval_set, os.path.join(out_dir, name), restrict,
-                          nusc=nusc)
+    m = evaluate_tracking(track_results(es, cfg, nz), dataroot, version, eval_set,
+                          os.path.join(out_dir, name), es.restrict, nusc=nusc)
     report[name] = {k: m[k] for k in ('amota', 'amotp', 'mota', 'ids', 'frag', 'recall')}
   return report
 
@@ -195,49 +231,6 @@ STUDY_AGES = (0, 1, 2)
 STUDY_CENTER_PX = (4.0, 8.0, 16.0, 32.0)
 STUDY_BASE = dict(num_slots=96, new_thresh=0.3, track_thresh=0.1, gate='area', alpha=1.0)
 AMOTA_TIE = 1e-3   # AMOTA differences below this (mean over seeds) count as ties
-
-
-@dataclasses.dataclass
-class EvalSet:
-  """One split of one dataset, loaded once: the sequences fed to the tracker and the devkit's
-  ground-truth tracks restricted to them (`evaluate_tracking(restrict=...)`), built once so
-  that each tracker run costs only its own predictions' conversion and accumulation."""
-  name: str
-  nusc: object
-  eval_set: str
-  cameras: tuple
-  sequences: list
-  tokens: list
-  tracks_gt: dict
-
-
-def prepare(name: str, nusc, eval_set: str, cameras: Sequence[str] | None = None) -> EvalSet:
-  """Loads the sequences of `eval_set` present in nusc and the restricted devkit ground truth."""
-  from nuscenes.eval.common.config import config_factory  # pylint: disable=g-import-not-at-top
-  from nuscenes.eval.common.data_classes import EvalBoxes  # pylint: disable=g-import-not-at-top
-  from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt  # pylint: disable=g-import-not-at-top
-  from nuscenes.eval.tracking.data_classes import TrackingBox  # pylint: disable=g-import-not-at-top
-  from nuscenes.eval.tracking.loaders import create_tracks  # pylint: disable=g-import-not-at-top
-  from nuscenes.utils.splits import create_splits_scenes  # pylint: disable=g-import-not-at-top
-  if cameras is None:
-    cameras = sorted({sd['channel'] for sd in nusc.sample_data if sd['channel'].startswith('CAM')})
-  split = set(create_splits_scenes()[eval_set])
-  present = sorted(split & {s['name'] for s in nusc.scene})
-  if not present:
-    raise ValueError(f'{nusc.dataroot}: scene.name: no scene of split {eval_set!r} in the dataset')
-  seqs = load_sequences(nusc, cameras, present)
-  reader = nuscenes_reader.Reader(nusc)
-  restrict = fed_pairs(seqs, lambda s: {v: k for k, v in reader.track_ids(s).items()})
-  tokens = [s['token'] for s in nusc.sample if nusc.get('scene', s['scene_token'])['name'] in split]
-  cfg = config_factory('tracking_nips_2019')
-  with contextlib.redirect_stdout(io.StringIO()):
-    gt = load_gt(nusc, eval_set, TrackingBox, verbose=False)
-    gt = filter_eval_boxes(nusc, add_center_dist(nusc, gt), cfg.class_range, verbose=False)
-    kept = EvalBoxes()
-    for token in gt.sample_tokens:
-      kept.add_boxes(token, [b for b in gt[token] if (token, b.tracking_id) in restrict])
-    tracks_gt = create_tracks(kept, nusc, eval_set, gt=True)
-  return EvalSet(name, nusc, eval_set, tuple(cameras), seqs, tokens, tracks_gt)
 
 
 def score(es: EvalSet, results: dict) -> dict:
@@ -295,8 +288,7 @@ def run_config(es: EvalSet, seeds: Sequence[int], noise: Mapping[str, float],
   rows = []
   for seed in seeds:
     nz = gt_detections.Noise.create(**dict(noise, seed=seed))
-    outs = track_sequences(es.sequences, cfg, nz, cameras=es.cameras)
-    m = score(es, tracking_results(es.sequences, outs, es.tokens))
+    m = score(es, track_results(es, cfg, nz))
     rows.append({k: float(m[k]) for k in ('amota', 'mota', 'ids', 'recall')})
   mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
   mean['amota_std'] = float(np.std([r['amota'] for r in rows]))

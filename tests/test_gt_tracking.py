@@ -129,29 +129,23 @@ def test_track_command_ground_truth_scores_perfectly(track_command):
 
 @pytest.fixture(scope='module')
 def tracked(real_nusc):
-  seqs = ab.load_sequences(real_nusc, ('CAM_FRONT',))
+  es = ab.prepare('real', real_nusc, SPLIT, CAMERAS)
   cfg = tracking.TrackConfig.from_config({}, num_slots=64, max_age=10, propagate=False)
-  outs = ab.track_sequences(seqs, cfg, gt_detections.Noise.create(), cameras=('CAM_FRONT',),
-                            lookback=11)
   tokens = [s['token'] for s in real_nusc.sample]
-  return seqs, outs, tokens
+  return es, ab.track_results(es, cfg, gt_detections.Noise.create()), tokens
 
 
 def test_zero_noise_ground_truth_is_tracked_perfectly(tracked, real_nusc, real_root, tmp_path):
-  seqs, outs, tokens = tracked
-  results = ab.tracking_results(seqs, outs, tokens)
-  reader_ids = ab.nuscenes_reader.Reader(real_nusc)._track_ids  # pylint: disable=protected-access
-  restrict = ab.fed_pairs(seqs, lambda s: {v: k for k, v in reader_ids(s).items()})
-  assert len(restrict) > 300
-  m = ab.evaluate_tracking(results, real_root, 'v1.0-mini', 'mini_val', tmp_path, restrict,
+  es, results, _ = tracked
+  assert len(es.restrict) > 300
+  m = ab.evaluate_tracking(results, real_root, 'v1.0-mini', 'mini_val', tmp_path, es.restrict,
                            nusc=real_nusc)
   assert m['amota'] == pytest.approx(1.0)
   assert m['ids'] == 0 and m['frag'] == 0
 
 
 def test_exported_boxes_are_the_annotations(tracked, real_nusc):
-  seqs, outs, tokens = tracked
-  results = ab.tracking_results(seqs, outs, tokens)
+  _, results, tokens = tracked
   assert set(results['results']) == set(tokens)
   assert results['meta']['use_camera'] and results['meta']['use_radar']
   ann = {}

@@ -1,8 +1,10 @@
 """The association study driver (eval/ablation_association.py --study) on the small synth world.
 
 The study's fast scorer must give the devkit's own numbers (`evaluate_tracking`, TrackingEval
-with the restricted ground truth); a tiny study must run end to end and give a finite AMOTA for
-every reported variant; the selection rule and the command line are checked by hand.
+with the restricted ground truth); the ground truth it feeds (`cftrack track --detections gt`'s
+path) must be what the devkit evaluates in the camera's view, by the devkit's own functions; a
+tiny study must run end to end and give a finite AMOTA for every reported variant; the selection
+rule and the command line are checked by hand.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from nuscenes.eval.detection.utils import category_to_detection_name
+from nuscenes.utils.geometry_utils import BoxVisibility
 
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
@@ -27,16 +31,31 @@ def test_score_equals_devkit_tracking_eval(val, synth_nusc, synth_root, tmp_path
   cfg = tracking.TrackConfig.from_config(ab.STUDY_BASE, beta=4.0, delta=4.0, max_age=1,
                                          propagate=True)
   nz = gt_detections.Noise.create(**dict(ab.STUDY_NOISE, seed=3))
-  outs = ab.track_sequences(train.sequences, cfg, nz, cameras=train.cameras)
-  results = ab.tracking_results(train.sequences, outs, train.tokens)
-  reader = ab.nuscenes_reader.Reader(synth_nusc)
-  restrict = ab.fed_pairs(train.sequences, lambda s: {v: k for k, v in reader.track_ids(s).items()})
-  want = ab.evaluate_tracking(results, synth_root, 'v1.0-mini', 'mini_val', tmp_path, restrict,
-                              nusc=synth_nusc)
+  results = ab.track_results(train, cfg, nz)
+  want = ab.evaluate_tracking(results, synth_root, 'v1.0-mini', 'mini_val', tmp_path,
+                              train.restrict, nusc=synth_nusc)
   got = ab.score(train, results)
   assert 0.0 < got['amota'] < 1.0   # the noise makes it imperfect, the tracker makes it useful
   for key in ('amota', 'amotp', 'mota', 'ids', 'frag', 'recall', 'tp', 'fp', 'fn'):
     assert got[key] == pytest.approx(want[key], nan_ok=True), key
+
+
+def test_study_feeds_what_the_devkit_evaluates_in_view(val, synth_nusc):
+  """The fed (sample, instance) pairs are, by the devkit's own functions, every annotation of
+  the 10 classes with a lidar or radar point that the camera sees (a corner in the image,
+  BoxVisibility.ANY): no occlusion filter, no box cut."""
+  want = set()
+  for seq in val.sequences:
+    for token in seq.sample_tokens:
+      sample = synth_nusc.get('sample', token)
+      _, boxes, _ = synth_nusc.get_sample_data(sample['data'][seq.camera],
+                                               box_vis_level=BoxVisibility.ANY)
+      for b in boxes:
+        a = synth_nusc.get('sample_annotation', b.token)
+        if (category_to_detection_name(a['category_name']) is not None
+            and a['num_lidar_pts'] + a['num_radar_pts'] > 0):
+          want.add((token, a['instance_token']))
+  assert val.restrict == want and len(want) > 30
 
 
 def test_tiny_study_gives_finite_amota_per_variant(val):
