@@ -145,8 +145,13 @@ def gt_extra(seq: pipeline.SequenceData, index_base: int, lookback: int = 3
                                index=np.arange(index_base, index_base + t, dtype=np.int32))
 
 
-def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3) -> tracking.Scene:
-  """tracking.Scene with leaves [S,C,T,...] of up to pad_to scenes (invalid copies pad it)."""
+def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3,
+                first: int = 0) -> tracking.Scene:
+  """tracking.Scene with leaves [S,C,T,...] of up to pad_to scenes (invalid copies pad it).
+
+  first: the index of groups[0] in the split, so that every (scene, camera, frame) of a split
+  keys its own ground-truth noise draws (all batches of a split share T).
+  """
   rows = []
   for g_idx, group in enumerate(groups + [groups[-1]] * (pad_to - len(groups))):
     pad = g_idx >= len(groups)
@@ -154,7 +159,8 @@ def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3) -> tracki
     for c, seq in enumerate(group):
       frames = seq.frames.replace(valid=np.zeros_like(seq.frames.valid)) if pad else seq.frames
       t = frames.valid.shape[0]
-      extra = gt_extra(seq, (g_idx * len(group) + c) * t, lookback) if with_gt else None
+      index_base = ((first + g_idx) * len(group) + c) * t
+      extra = gt_extra(seq, index_base, lookback) if with_gt else None
       cams.append(tracking.Scene(frames=frames, extra=extra,
                                  id_base=tracking.camera_id_base(c)))
     rows.append(jax.tree.map(lambda *a: np.stack(a), *cams))
@@ -189,7 +195,8 @@ def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bo
   compiled = None
   for b, start in enumerate(range(0, len(groups), scenes_per_batch)):
     chunk = groups[start:start + scenes_per_batch]
-    scenes = scene_batch(chunk, with_gt, scenes_per_batch, lookback=track_cfg.max_age + 1)
+    scenes = scene_batch(chunk, with_gt, scenes_per_batch, lookback=track_cfg.max_age + 1,
+                         first=start)
     if extras is not None:
       scenes = scenes.replace(extra=extras[b])
     t0 = time.perf_counter()

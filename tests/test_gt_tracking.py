@@ -194,3 +194,14 @@ def test_detection_export_and_the_500_cap():
       assert b['attribute_name'] in types.ATTRIBUTES[lo:hi]
   with pytest.raises(export.ExportError, match='not in the split'):
     export.results_dict([seq], ['a'], kind='detection')
+
+
+def test_scene_batches_key_their_own_noise(tracked):
+  # Each batch of a split keys its noise draws by the scenes' place in the split: two batches
+  # of the same scenes at different places draw different noise.
+  es, _, _ = tracked
+  n = len(es.groups)
+  first = track_lib.scene_batch(es.groups, True, n, first=0).extra.index
+  later = track_lib.scene_batch(es.groups, True, n, first=n).extra.index
+  assert not set(np.ravel(first)) & set(np.ravel(later))
+  assert len(set(np.ravel(first))) == np.size(first)
