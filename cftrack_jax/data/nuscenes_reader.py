@@ -365,8 +365,6 @@ class Reader:
       self._scene_ids[scene_name] = scene_track_ids(self.nusc, scene_samples(self.nusc, scene))
     return self._scene_ids[scene_name]
 
-  _track_ids = track_ids   # the name eval/ablation_association.py uses
-
   def read_sequence(self, seq: SequenceInfo) -> Iterator[SampleRecord]:
     for i, token in enumerate(seq.sample_tokens):
       yield self.read(token, seq.camera, seq.scene_name, i)
