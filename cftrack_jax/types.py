@@ -110,11 +110,14 @@ class Batch:
   frame: Frame; boxes: Boxes of this frame; pre_boxes: Boxes of the frame that pre_image shows
   (the same camera, a frame within +-2), used to render pre_hm and the tracking targets.
   aug_scale: [] f32 the scale augmentation factor (depth target = depth * aug_scale).
+  pre_dt: [] f32 seconds from the frame of pre_boxes to this one (0 when it is this frame);
+    None where unknown.
   """
   frame: Frame
   boxes: Boxes
   pre_boxes: Boxes
   aug_scale: jax.Array
+  pre_dt: jax.Array | None = None
 
 
 @struct.dataclass

@@ -83,6 +83,7 @@ def get_config() -> ml_collections.ConfigDict:
   w.velocity = 1.0
   w.nuscenes_att = 1.0
   w.rot_ce_masked = False            # True = CenterFusion HEAD (PR #64); False = published
+  w.association = 0.0                # > 0: learn alpha, beta, delta (association_loss.py)
 
   c.decode = dc = ml_collections.ConfigDict()
   dc.K = 100
@@ -102,6 +103,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.max_age = 2
   t.propagate = False                # True: move unmatched tracks with their velocity
   t.matcher = 'greedy'               # 'greedy' or 'hungarian'
+  t.learned_weights = True           # a run trained with loss.association: use its alpha..delta
 
   c.train = tr = ml_collections.ConfigDict()
   tr.epochs = 60

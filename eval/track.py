@@ -39,6 +39,7 @@ import numpy as np
 from flax import traverse_util
 
 from configs import synthetic_small
+from cftrack_jax import association_loss
 from cftrack_jax import export
 from cftrack_jax import file_detections
 from cftrack_jax import gt_detections
@@ -79,6 +80,24 @@ def load_variables(workdir: str) -> dict:
   """{'params', 'batch_stats'} of a training run's latest checkpoint."""
   flat, _ = ckpt_lib.read_arrays(workdir, ('params', 'batch_stats'))
   return traverse_util.unflatten_dict({tuple(k.split('/')): v for k, v in flat.items()})
+
+
+def use_learned_weights(cfg, variables: dict):
+  """(cfg, network variables): a run trained with the association loss keeps its learned
+  alpha, beta, delta in params['association']; they replace cfg.track's unless
+  cfg.track.learned_weights is False. The network's variables are returned without them."""
+  params = dict(variables['params'])
+  learned = params.pop(association_loss.PARAMS_KEY, None)
+  variables = {**variables, 'params': params}
+  if learned is None or not cfg.track.get('learned_weights', True):
+    return cfg, variables
+  w = association_loss.weights(np.asarray(learned['log_weights']))
+  cfg = cfg.copy_and_resolve_references()
+  cfg.track.alpha, cfg.track.beta, cfg.track.delta = (float(w[k]) for k in
+                                                       ('alpha', 'beta', 'delta'))
+  print(f'[track] the learned association weights: alpha {cfg.track.alpha:.4g} px^-2, '
+        f'beta {cfg.track.beta:.4g} m^-2, delta {cfg.track.delta:.4g} (m/s)^-2')
+  return cfg, variables
 
 
 def group_scenes(seqs: list[pipeline.SequenceData], cameras) -> list[list[pipeline.SequenceData]]:
@@ -318,7 +337,7 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   load_s = time.perf_counter() - t0
   extras = None
   if checkpoint:
-    variables = load_variables(checkpoint)
+    cfg, variables = use_learned_weights(cfg, load_variables(checkpoint))
     detect_fn = inference.make_detect_fn(cfg)
   elif detections == 'gt':
     variables = gt_detections.Noise.parse(noise)

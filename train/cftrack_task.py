@@ -4,7 +4,7 @@ One training step is, inside one jit:
   Batch (host: augmented images, radar pillar map, GT boxes of this and the previous frame)
     -> targets.make_train_inputs: pre_hm (with CenterTrack's disturbance) and the Targets
     -> CFTrackNet.apply (GT-driven frustum fusion, BatchNorm in training mode)
-    -> losses.total_loss -> gradients -> optax update.
+    -> losses.total_loss (+ the association loss, cfg.loss.association > 0) -> gradients -> optax.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from cftrack_jax import association_loss
 from cftrack_jax import losses
 from cftrack_jax.data import cache
 from cftrack_jax.data import pipeline
@@ -22,8 +23,15 @@ from train import trainer
 VAL_BATCHES = 4   # validation batches (deterministic, no augmentation) per evaluation
 
 
+def _assoc_weight(config) -> float:
+  return float(config.loss.get('association', 0.0))
+
+
 def forward(config, variables, batch, rng, train: bool):
   """(total loss, terms, new batch_stats) of a batch. batch: types.Batch with leading B."""
+  params = dict(variables['params'])
+  learned = params.pop(association_loss.PARAMS_KEY, None)
+  variables = {**variables, 'params': params}
   pre_hm, targets = targets_lib.make_train_inputs(batch, rng, config)
   f = batch.frame
   net = network.CFTrackNet(config)
@@ -36,6 +44,15 @@ def forward(config, variables, batch, rng, train: bool):
     outputs = net.apply(variables, *args, **kwargs)
     new_stats = variables.get('batch_stats', {})
   total, terms = losses.total_loss(outputs, targets, config.loss)
+  if learned is not None:
+    missing = {'tracking', 'velocity'} - set(outputs)
+    if missing:
+      raise ValueError(f'config.loss.association={_assoc_weight(config)} needs the heads '
+                       f'{sorted(missing)}, which this model does not output')
+    d = config.data
+    terms['association'] = association_loss.association_loss(
+        learned['log_weights'], outputs, targets, batch, (d.input_h, d.input_w), d.down_ratio)
+    total = total + _assoc_weight(config) * terms['association']
   return total, terms, new_stats
 
 
@@ -45,7 +62,11 @@ def make_task(config) -> trainer.Task:
   def init(rng, example):
     variables = network.init_variables(config, rng, batch=1)
     del example
-    return variables['params'], variables.get('batch_stats', {})
+    params = variables['params']
+    if _assoc_weight(config):
+      params = {**params, association_loss.PARAMS_KEY: {
+          'log_weights': association_loss.init_log_weights(config.track)}}
+    return params, variables.get('batch_stats', {})
 
   def loss_fn(params, batch_stats, batch, rng, train=True):
     total, terms, new_stats = forward(

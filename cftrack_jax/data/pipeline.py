@@ -143,7 +143,8 @@ def build_example(cur: dict, pre: dict, t0: int, geo: Geometry, rng: np.random.G
       ego_to_global=cur['ego_to_global'].astype(np.float32),
       timestamp=np.float32((int(cur['timestamp']) - t0) * 1e-6), valid=np.bool_(True))
   return dict(frame=frame, boxes=_boxes_dict(boxes), pre_boxes=_boxes_dict(pre_boxes),
-              aug_scale=np.float32(aug_s))
+              aug_scale=np.float32(aug_s),
+              pre_dt=np.float32((int(cur['timestamp']) - int(pre['timestamp'])) * 1e-6))
 
 
 def _decoder(rec: dict):
@@ -157,7 +158,8 @@ def _boxes_dict(boxes: types.Boxes) -> dict:
 def to_batch(tree: dict) -> types.Batch:
   """Nested dict (as build_example, any leading dims) -> types.Batch of NumPy arrays."""
   return types.Batch(frame=types.Frame(**tree['frame']), boxes=types.Boxes(**tree['boxes']),
-                     pre_boxes=types.Boxes(**tree['pre_boxes']), aug_scale=tree['aug_scale'])
+                     pre_boxes=types.Boxes(**tree['pre_boxes']), aug_scale=tree['aug_scale'],
+                     pre_dt=tree.get('pre_dt'))
 
 
 # ----------------------------------------------------------------------------- training

@@ -1,0 +1,120 @@
+"""The training-time association loss (cftrack_jax/association_loss.py) on a real batch of the
+synthetic world: oracle heads make the true matches near certain, wrong displacements do not,
+gradients reach the weights and the heads, and `cftrack track` picks the learned weights up."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import synthetic_small
+from cftrack_jax import association_loss
+from cftrack_jax.data import convert
+from cftrack_jax.data import pipeline
+from cftrack_jax.data import targets as targets_lib
+from eval import track as track_lib
+from train import cftrack_task
+
+
+@pytest.fixture(scope='module')
+def cfg_batch(synth_root, tmp_path_factory):
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(synth_root), 'v1.0-mini'
+  cfg.cache_dir = str(tmp_path_factory.mktemp('cache'))
+  cfg.batch_size = 4
+  cfg.data.aug.hm_disturb = cfg.data.aug.lost_disturb = cfg.data.aug.fp_disturb = 0.0
+  cfg.loss.association = 1.0
+  convert.convert(cfg.dataroot, cfg.version, cfg.cache_dir, cfg.data.cameras, cfg.data,
+                  progress=False)
+  it = pipeline.make_train_iterator(cfg, cfg.cache_dir, split='all', train=False, num_epochs=1,
+                                    shard_index=0, shard_count=1)
+  batch = jax.tree.map(jnp.asarray, next(iter(it)))
+  _, targets = targets_lib.make_train_inputs(batch, jax.random.PRNGKey(0), cfg)
+  # Objects whose integer peaks coincide share one value of a dense head: only the first of
+  # each peak is kept, so that oracle heads can hold every kept object's own values.
+  ind, mask = np.asarray(targets.ind), np.array(targets.mask)
+  for b in range(ind.shape[0]):
+    seen = set()
+    for i in np.nonzero(mask[b])[0]:
+      mask[b, i] = ind[b, i] not in seen
+      seen.add(ind[b, i])
+  return cfg, batch, targets.replace(mask=jnp.asarray(mask))
+
+
+def _oracle_outputs(cfg, targets, batch):
+  """Dense head maps that hold the targets at every object's peak (zeros elsewhere)."""
+  b, o = targets.ind.shape
+  ho, wo = cfg.data.input_h // cfg.data.down_ratio, cfg.data.input_w // cfg.data.down_ratio
+
+  def dense(values):  # [B,O,C] at ind -> [B,Ho,Wo,C]; objects outside the mask write nowhere
+    c = values.shape[-1]
+    where = jnp.where(targets.mask > 0, targets.ind, ho * wo)
+    flat = jnp.zeros((b, ho * wo + 1, c)).at[jnp.arange(b)[:, None], where].set(values)
+    return flat[:, :-1].reshape(b, ho, wo, c)
+
+  depth = jnp.maximum(targets.dep, 1e-3)                  # metres times aug_scale
+  velocity = jnp.nan_to_num(batch.boxes.velocity)         # also where the target is masked
+  return {'tracking': dense(targets.tracking), 'dep_sec': dense(-jnp.log(depth)),
+          'velocity': dense(velocity)}
+
+
+LOSS = jax.jit(association_loss.association_loss, static_argnums=(4, 5))
+
+
+def _loss(cfg, log_w, outputs, targets, batch):
+  return LOSS(log_w, outputs, targets, batch, (cfg.data.input_h, cfg.data.input_w),
+              cfg.data.down_ratio)
+
+
+def test_oracle_heads_make_the_true_matches_certain(cfg_batch):
+  cfg, batch, targets = cfg_batch
+  tracked = float(targets.tracking_mask.sum())
+  assert tracked >= 4, 'the batch must hold objects seen in the previous frame'
+  # alpha 1 px^-2, beta and delta 0.01: between the two frames (up to 1.5 s apart) objects
+  # accelerate, and the ego's own motion shifts every camera-frame depth.
+  sharp = jnp.asarray([0.0, np.log(0.01), np.log(0.01), 5.0], jnp.float32)
+  oracle = _oracle_outputs(cfg, targets, batch)
+  good = float(_loss(cfg, sharp, oracle, targets, batch))
+  assert good < 0.05, good
+  wrong = {**oracle, 'tracking': jnp.zeros_like(oracle['tracking'])}
+  bad = float(_loss(cfg, sharp, wrong, targets, batch))
+  assert bad > 10 * good + 0.5, (good, bad)
+
+
+def test_gradients_reach_the_weights_and_the_heads(cfg_batch):
+  cfg, batch, targets = cfg_batch
+  oracle = _oracle_outputs(cfg, targets, batch)
+  noisy = {k: v + 0.5 * jax.random.normal(jax.random.PRNGKey(i), v.shape) * (v != 0)
+           for i, (k, v) in enumerate(oracle.items())}
+  log_w = association_loss.init_log_weights(cfg.track)
+  g_w, g_out = jax.jit(jax.grad(
+      lambda w, out: association_loss.association_loss(
+          w, out, targets, batch, (cfg.data.input_h, cfg.data.input_w), cfg.data.down_ratio),
+      argnums=(0, 1)))(log_w, noisy)
+  assert np.all(np.isfinite(g_w)) and np.all(np.asarray(g_w) != 0), g_w
+  for name in ('tracking', 'dep_sec', 'velocity'):
+    g = np.asarray(g_out[name])
+    assert np.all(np.isfinite(g)) and np.any(g != 0), name
+
+
+def test_train_forward_adds_the_term_and_track_uses_the_learned_weights(cfg_batch):
+  cfg, batch, _ = cfg_batch
+  task = cftrack_task.make_task(cfg)
+  params, stats = task.init(jax.random.PRNGKey(0), None)
+  assert association_loss.PARAMS_KEY in params
+  terms = jax.jit(lambda p, s, b: task.eval_fn(p, s, b))(params, stats, batch)
+  assert np.isfinite(float(terms['association'])) and float(terms['association']) > 0
+  # `cftrack track` takes the weights from params['association'] and gives the network the rest.
+  log_w = jnp.log(jnp.asarray([2.0, 30.0, 7.0])).tolist() + [4.0]
+  variables = {'params': {**params, association_loss.PARAMS_KEY: {
+      'log_weights': np.asarray(log_w, np.float32)}}, 'batch_stats': stats}
+  tcfg, net_vars = track_lib.use_learned_weights(cfg, variables)
+  assert (tcfg.track.alpha, tcfg.track.beta, tcfg.track.delta) == pytest.approx((2, 30, 7),
+                                                                                rel=1e-5)
+  assert association_loss.PARAMS_KEY not in net_vars['params']
+  assert cfg.track.alpha == 1.0                            # the caller's config is untouched
+  cfg_off = cfg.copy_and_resolve_references()
+  cfg_off.track.learned_weights = False
+  assert track_lib.use_learned_weights(cfg_off, variables)[0].track.alpha == 1.0
