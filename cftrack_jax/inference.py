@@ -6,7 +6,8 @@
 `detect(variables, frame, pre_hm, pre_image, extra)` runs CFTrackNet on one frame (batch of one
 inside the scan; `vmap` over scenes and cameras batches it), with the frustum fusion driven by
 the primary heads' top-K, and decodes the top-K detections (secondary depth and rotation, amodal
-centre, camera-frame 3D boxes). `extra` is unused (the ground-truth detector's slot).
+centre decoded as config.decode.amodal_origin says, camera-frame 3D boxes). `extra` is unused
+(the ground-truth detector's slot).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def make_detect_fn(config):
   net = network.CFTrackNet(config)
   k = int(config.decode.K)
   velocity_mode = config.decode.velocity_mode
+  amodal_origin = config.decode.get('amodal_origin', 'bbox')
 
   def detect(variables, frame: types.Frame, pre_hm, pre_image, extra) -> types.Detections:
     del extra
@@ -31,7 +33,7 @@ def make_detect_fn(config):
     outputs = net.apply(variables, add(frame.image), add(pre_image), add(pre_hm),
                         add(frame.pc_dep), add(frame.calib), add(frame.trans_output))
     one = {name: out[0] for name, out in outputs.items() if name != 'pc_hm'}
-    return decode.decode(one, frame, k, velocity_mode)
+    return decode.decode(one, frame, k, velocity_mode, amodal_origin)
 
   return detect
 

@@ -62,6 +62,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.pre_img = True
   m.pre_hm = True
   m.dtype = 'float32'                # 'bfloat16' compute on accelerators
+  m.dep_prior = 0.0                  # depth (m) the depth heads start at; 0 = zero bias (1 m)
 
   c.fusion = f = ml_collections.ConfigDict()
   f.parity = False                   # True: reproduce CenterFusion's quirks exactly
@@ -88,6 +89,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.decode = dc = ml_collections.ConfigDict()
   dc.K = 100
   dc.velocity_mode = 'paper'         # 'paper' keeps the predicted direction; 'parity' = CF
+  dc.amodal_origin = 'bbox'          # 'bbox' = CF (biased by reg); 'peak' = as trained (decode.py)
 
   c.track = t = ml_collections.ConfigDict()
   t.num_slots = 128                  # M

@@ -30,12 +30,20 @@ def get_config():
   m.node = 'conv'
   m.head_conv = 32
   m.sec_head_conv = 32
+  # Start the depth heads at 20 m (the synthetic objects' median depth is 26 m), not at 1 m:
+  # measured on one fixed batch, the zero bias's early depth gradients hold every head back
+  # (300 Adam steps: hm 0.128 -> 0.020, dep 2.0 m -> 0.67 m with the prior).
+  m.dep_prior = 20.0
 
   c.decode.K = 32
+  # One output pixel is ~28 full-res pixels here: decode the amodal centre from the integer peak,
+  # as its target was built, not from the sub-pixel centre (the reference's bias of ~1/2 pixel).
+  c.decode.amodal_origin = 'peak'
   c.track.num_slots = 48
-  # A detector trained for minutes on a CPU is under-confident: its peaks stay below the paper's
-  # new_thresh 0.3 for a long time, so the demo opens tracks from 0.2.
-  c.track.new_thresh = 0.2
+  # The learning rate drops 10x after 2/3 of the run (40 of the 60 epochs total_steps stands for):
+  # a short run must reach its low-rate phase (measured after 898 steps: 200 more at 2e-4 take
+  # the validation loss from 16.3 to 14.9 and mini_val mAP from 0.023 to 0.033).
+  c.train.lr_steps = (40,)
   c.train.log_every = 10
   c.train.checkpoint_every = 100
   c.train.eval_every = 100

@@ -31,10 +31,14 @@ from train import trainer
 
 SYNTH_SCENES = 10
 SYNTH_SAMPLES = 20
+# Steps of batch 8. The run should end on its step count, after the learning-rate drop at 2/3
+# of it (configs/synthetic_small.py), rather than on the time budget, which guards slow or busy
+# machines: a 2-core CPU shared with other work made 731 steps in 9 minutes.
+TOTAL_STEPS = 900
 
 
 def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None = None,
-         version: str = 'v1.0-mini', total_steps: int = 1000, synth_kw: dict | None = None,
+         version: str = 'v1.0-mini', total_steps: int = TOTAL_STEPS, synth_kw: dict | None = None,
          overrides: tuple[str, ...] = ()) -> dict:
   """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}."""
   t_start = time.perf_counter()

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from configs import synthetic_small
+from cftrack_jax import losses
 from cftrack_jax import types
+from cftrack_jax.model import dla
 from cftrack_jax.model import heads
 from cftrack_jax.model import network
 
@@ -69,6 +71,20 @@ def test_hm_prior_bias_and_zero_biases(small):
   assert abs(float(np.median(infer['hm'])) + 4.6) < 1.0
 
 
+def test_depth_heads_start_at_the_configured_prior(small):
+  cfg, variables, _, _, _ = small
+  p = variables['params']
+  want = -np.log(cfg.model.dep_prior)
+  np.testing.assert_allclose(p['primary']['dep']['conv1']['bias'], want, rtol=1e-6)
+  np.testing.assert_allclose(p['secondary']['dep_sec']['conv3']['bias'], want, rtol=1e-6)
+  # 1 / sigmoid(x) - 1 = exp(-x): the bias alone decodes to the prior.
+  np.testing.assert_allclose(losses.output_depth(jnp.float32(want)), cfg.model.dep_prior,
+                             rtol=1e-4)
+  assert heads.depth_prior_bias(0.0) == 0.0   # the reference: zero bias, 1 m
+  with pytest.raises(ValueError, match='dep_prior'):
+    heads.depth_prior_bias(-1.0)
+
+
 def test_gt_fusion_paints_the_object(small):
   cfg, _, _, _, (infer, train, _) = small
   painted = np.asarray(train['pc_hm'][0])
@@ -95,3 +111,25 @@ def test_images_are_normalised_with_centernet_bgr_stats():
   want = (np.array([0, 0, 1.0]) - [0.40789654, 0.44719302, 0.47026115]) / [
       0.28863828, 0.27408164, 0.27809835]
   np.testing.assert_allclose(out[0, 1], want, rtol=1e-5)
+
+
+def test_up_conv_equals_the_grouped_transposed_conv_with_gradients():
+  """The phase-wise UpConv against XLA's dilated grouped convolution, values and gradients."""
+  rng = np.random.default_rng(1)
+  for f in (2, 4, 8):
+    k, p = 2 * f, f // 2
+    x = jnp.asarray(rng.normal(size=(2, 3, 5, 4)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(k, k, 1, 4)), jnp.float32)
+
+    def lax_up(x, kernel):
+      return jax.lax.conv_general_dilated(
+          x, kernel[::-1, ::-1], (1, 1), [(k - 1 - p, k - 1 - p)] * 2, lhs_dilation=(f, f),
+          dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=4)
+
+    ours = lambda x, kernel: dla.transposed_depthwise_up(x, kernel, f)
+    np.testing.assert_allclose(ours(x, kernel), lax_up(x, kernel), atol=1e-5)
+    loss = lambda fn: jax.grad(lambda a, b: jnp.sum(jnp.sin(fn(a, b))), argnums=(0, 1))(x, kernel)
+    for got, want in zip(loss(ours), loss(lax_up)):
+      np.testing.assert_allclose(got, want, atol=1e-4)
+  with pytest.raises(ValueError, match='even'):
+    dla.transposed_depthwise_up(x, kernel, 3)

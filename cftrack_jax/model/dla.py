@@ -154,11 +154,49 @@ def bilinear_up_kernel(factor: int, channels: int) -> np.ndarray:
   return np.broadcast_to(w[:, :, None, None], (k, k, 1, channels)).copy()
 
 
+def _up_taps(factor: int) -> list[list[tuple[int, int]]]:
+  """Per output phase r (output index f*q + r), the two (input offset, kernel index) taps.
+
+  torch's transposed conv: y[o] = sum_i x[i] w[o + p - f*i] over 0 <= o + p - f*i < 2f, with
+  p = f // 2, so output f*q + r reads the inputs q + d for the two d that keep the kernel
+  index f*(-d) + r + p inside the kernel.
+  """
+  p = factor // 2
+  return [[(0, r + p), (-1, factor + r + p)] if r + p < factor else
+          [(1, r + p - factor), (0, r + p)] for r in range(factor)]
+
+
+def transposed_depthwise_up(x: jax.Array, kernel: jax.Array, factor: int) -> jax.Array:
+  """torch ConvTranspose2d(C, C, 2f, stride f, padding f//2, groups=C): [B,H,W,C] -> [B,fH,fW,C].
+
+  Computed phase by phase: each of the f x f output phases is a sum of 2 x 2 shifted copies of
+  the input times one kernel tap per channel. The same numbers as the dilated grouped
+  convolution (jax.lax.conv_general_dilated with lhs_dilation and feature_group_count=C), which
+  XLA's CPU backend runs ~50x slower (its gradient too): there it was the largest share of the
+  small config's train step.
+
+  Args:
+    x: [B,H,W,C]. kernel: [2f,2f,1,C] in torch's orientation. factor: f, even.
+  """
+  if factor < 2 or factor % 2:
+    raise ValueError(f'UpConv: the upsampling factor must be even, got {factor}')
+  b, h, w, c = x.shape
+  xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  taps = _up_taps(factor)
+
+  def phase(ry, rx):
+    return sum(xp[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w] * kernel[ky, kx, 0]
+               for dy, ky in taps[ry] for dx, kx in taps[rx])
+
+  rows = [jnp.stack([phase(ry, rx) for rx in range(factor)], 3) for ry in range(factor)]
+  return jnp.stack(rows, 2).reshape(b, h * factor, w * factor, c)   # [B,H,f,W,f,C] interleaved
+
+
 class UpConv(nn.Module):
   """torch ConvTranspose2d(C, C, 2f, stride f, padding f//2, groups=C, bias=False), NHWC.
 
-  kernel [2f,2f,1,C] is in torch's transposed-conv orientation; the transposed conv is a conv of
-  the f-dilated input with the spatially flipped kernel and padding 2f-1-f//2 per side.
+  kernel [2f,2f,1,C] is in torch's transposed-conv orientation (bilinear init, trainable, as
+  CenterNet's fill_up_weights); see `transposed_depthwise_up`.
   """
   factor: int
   dtype: jnp.dtype = jnp.float32
@@ -166,13 +204,9 @@ class UpConv(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     f, c = self.factor, x.shape[-1]
-    k, p = 2 * f, f // 2
     kernel = self.param('kernel', lambda rng, shape: jnp.asarray(bilinear_up_kernel(f, c)),
-                        (k, k, 1, c))
-    return jax.lax.conv_general_dilated(
-        x, kernel[::-1, ::-1].astype(self.dtype), window_strides=(1, 1),
-        padding=[(k - 1 - p, k - 1 - p)] * 2, lhs_dilation=(f, f),
-        dimension_numbers=('NHWC', 'HWIO', 'NHWC'), feature_group_count=c)
+                        (2 * f, 2 * f, 1, c))
+    return transposed_depthwise_up(x, kernel.astype(self.dtype), f)
 
 
 class Node(nn.Module):

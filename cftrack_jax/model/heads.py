@@ -7,11 +7,15 @@ features concatenated with the 3-channel radar heatmap pc_hm.
 
 Init: kernels use torch's Conv2d default (kaiming_uniform(a=sqrt(5)), i.e. U(+-1/sqrt(fan_in)));
 biases are zero except the final bias of 'hm', the focal-loss prior -4.6 (the reference keeps
-torch's default random bias on hm's first conv; here it is zero).
+torch's default random bias on hm's first conv; here it is zero), and, optionally, the final
+bias of the depth heads: the metric depth is 1 / sigmoid(x) - 1 = exp(-x), so a zero bias starts
+every object at 1 m, and `depth_prior_bias(d0)` = -log(d0) starts it at d0 metres instead
+(config.model.dep_prior; 0 = the reference's zero bias).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Mapping
 
 import flax.linen as nn
@@ -21,6 +25,15 @@ import jax.numpy as jnp
 from cftrack_jax.model.dcn import torch_conv_init
 
 HM_PRIOR_BIAS = -4.6
+DEPTH_HEADS = ('dep', 'dep_sec')
+
+
+def depth_prior_bias(prior_depth: float) -> float:
+  """The depth heads' final bias that decodes to prior_depth metres (0 = no prior: bias 0)."""
+  if prior_depth < 0:
+    raise ValueError(f'config.model.dep_prior={prior_depth}: a depth in metres (> 0), or 0 for '
+                     'none')
+  return -math.log(prior_depth) if prior_depth else 0.0
 
 
 def primary_head_channels(num_classes: int) -> dict[str, int]:
@@ -53,15 +66,24 @@ class Head(nn.Module):
 
 
 class Heads(nn.Module):
-  """A set of heads on the same features: {name: [B,H,W,C_name]} (float32)."""
+  """A set of heads on the same features: {name: [B,H,W,C_name]} (float32).
+
+  dep_prior: the depth (m) the depth heads start at (0 = zero bias, the reference).
+  """
   channels: Mapping[str, int]
   hidden: int
   num_convs: int = 1
   dtype: jnp.dtype = jnp.float32
+  dep_prior: float = 0.0
+
+  def final_bias(self, name: str) -> float:
+    if name == 'hm':
+      return HM_PRIOR_BIAS
+    return depth_prior_bias(self.dep_prior) if name in DEPTH_HEADS else 0.0
 
   @nn.compact
   def __call__(self, x: jax.Array) -> dict[str, jax.Array]:
     return {
-        name: Head(c, self.hidden, self.num_convs, HM_PRIOR_BIAS if name == 'hm' else 0.0,
-                   self.dtype, name=name)(x).astype(jnp.float32)
+        name: Head(c, self.hidden, self.num_convs, self.final_bias(name), self.dtype,
+                   name=name)(x).astype(jnp.float32)
         for name, c in self.channels.items()}

@@ -61,15 +61,16 @@ class CFTrackNet(nn.Module):
     phm = pre_hm.astype(dtype) if m.pre_hm else None
     feats = dla.DLASeg(tuple(m.levels), tuple(m.channels), m.node, m.pre_img, m.pre_hm, dtype,
                        name='backbone')(x, pre, phm, train)
+    dep_prior = float(m.get('dep_prior', 0.0))
     out = heads.Heads(heads.primary_head_channels(self.config.data.num_classes), m.head_conv, 1,
-                      dtype, name='primary')(feats)
+                      dtype, dep_prior, name='primary')(feats)
     if fusion_boxes is not None:
       pc_hm = fusion.fusion_pc_hm(pc_dep, calib, trans_output, self.config, boxes=fusion_boxes)
     else:
       pc_hm = fusion.fusion_pc_hm(pc_dep, calib, trans_output, self.config, outputs=out)
     fused = jnp.concatenate([feats, pc_hm.astype(dtype)], axis=-1)
     out.update(heads.Heads(heads.SECONDARY_HEAD_CHANNELS, m.sec_head_conv, m.num_sec_head_convs,
-                           dtype, name='secondary')(fused))
+                           dtype, dep_prior, name='secondary')(fused))
     out['pc_hm'] = pc_hm
     return out
 
