@@ -386,7 +386,7 @@ def col_to_row(row_to_col: jax.Array, num_cols: int) -> jax.Array:
 
 # ----------------------------------------------------------------------------- soft
 def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhorn',
-               num_iters: int = 50) -> jax.Array:
+               num_iters: int = 50, log: bool = False) -> jax.Array:
   """Differentiable assignment probabilities over the gated costs.
 
   Every row and column gets a dustbin ("unmatched") with cost `unmatched_cost`; a pair outside
@@ -403,7 +403,9 @@ def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhor
     temperature: [] > 0, in cost units (px^2 when alpha = 1).
     unmatched_cost: [] the dustbin cost (a pair costlier than this prefers to stay unmatched).
     method: 'sinkhorn' or 'softmin'; num_iters: Sinkhorn iterations.
-  Returns: [K, M+1] probabilities, column M = unmatched.
+    log: return log-probabilities (exact in log space: a loss on a near-impossible true match
+      keeps its gradient, where log(p + eps) would saturate).
+  Returns: [K, M+1] probabilities (or their logs), column M = unmatched.
   """
   k, m = costs.cost.shape
   neg = jnp.asarray(-1e30, costs.cost.dtype)
@@ -411,7 +413,7 @@ def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhor
   dust = -unmatched_cost / temperature
   if method == 'softmin':
     full = jnp.concatenate([logits, jnp.broadcast_to(dust, (k, 1))], axis=1)
-    return jax.nn.softmax(full, axis=1)
+    return jax.nn.log_softmax(full, axis=1) if log else jax.nn.softmax(full, axis=1)
   if method != 'sinkhorn':
     raise ValueError(f"soft_match method must be 'sinkhorn' or 'softmin', got {method!r}")
   z = jnp.concatenate([
@@ -429,8 +431,8 @@ def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhor
     return (u, v), None
 
   (u, v), _ = jax.lax.scan(step, (jnp.zeros(k + 1), jnp.zeros(m + 1)), None, length=num_iters)
-  p = jnp.exp(z + u[:, None] + v[None, :])
-  return p[:k]
+  log_p = (z + u[:, None] + v[None, :])[:k]
+  return log_p if log else jnp.exp(log_p)
 
 
 def associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,

@@ -16,7 +16,8 @@ the softmin is the posterior over candidates, i.e. alpha = 1 / (2 s_p^2) and so 
 errors' per-axis variances (eval/learn_association.py checks that on controlled data).
 
 The weights live in the params as `params['association']['log_weights']` = [log alpha,
-log beta, log delta, dustbin cost], trained with everything else when cfg.loss.association > 0.
+log beta, log delta, dustbin cost] / LOG_SCALE, trained with everything else when
+cfg.loss.association > 0.
 """
 
 from __future__ import annotations
@@ -33,22 +34,32 @@ from cftrack_jax.data import targets as targets_lib
 PARAMS_KEY = 'association'
 
 
-def init_log_weights(track_cfg) -> jax.Array:
-  """[4] initial log alpha, log beta, log delta, dustbin cost from cfg.track (a zero weight
-  starts at 1e-3 of alpha, so that it can grow)."""
-  alpha = float(track_cfg.alpha)
-  floor = 1e-3 * alpha
-  w = [alpha, max(float(track_cfg.beta), floor), max(float(track_cfg.delta), floor)]
-  return jnp.asarray(np.log(w).tolist() + [5.0], jnp.float32)
+# Adam moves a parameter by about the learning rate per step; the weights are stored divided by
+# LOG_SCALE so that their logs move LOG_SCALE times faster (0.1 per step at lr 2e-3).
+LOG_SCALE = 50.0
+ALPHA_INIT = 1e-3     # px^-2: a 22 px error costs half a nat at the start
 
 
-def weights(log_weights) -> dict[str, jax.Array]:
-  """{'alpha', 'beta', 'delta', 'unmatched_cost'} of log_weights [4]."""
-  return {'alpha': jnp.exp(log_weights[0]), 'beta': jnp.exp(log_weights[1]),
-          'delta': jnp.exp(log_weights[2]), 'unmatched_cost': log_weights[3]}
+def init_params(track_cfg) -> jax.Array:
+  """[4] the initial parameters (log alpha, log beta, log delta, dustbin cost) / LOG_SCALE.
+
+  alpha starts at ALPHA_INIT; beta and delta keep cfg.track's ratios to alpha, with floors of
+  1e-2 m^-2 and 1e-2 (m/s)^-2 so that a zero weight can grow.
+  """
+  ratio = ALPHA_INIT / float(track_cfg.alpha)
+  w = [ALPHA_INIT, max(float(track_cfg.beta) * ratio, 1e-2),
+       max(float(track_cfg.delta) * ratio, 1e-2)]
+  return jnp.asarray(np.log(w).tolist() + [3.0], jnp.float32) / LOG_SCALE
 
 
-def _one(log_w, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types.Boxes,
+def weights(params) -> dict[str, jax.Array]:
+  """{'alpha', 'beta', 'delta', 'unmatched_cost'} of the parameters [4] (`init_params`)."""
+  v = params * LOG_SCALE
+  return {'alpha': jnp.exp(v[0]), 'beta': jnp.exp(v[1]), 'delta': jnp.exp(v[2]),
+          'unmatched_cost': v[3]}
+
+
+def _one(params, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types.Boxes,
          trans_input, aug_scale, pre_dt, input_hw, down_ratio: int):
   """(summed log-likelihood [], rows []) of one example; outputs {name: [Ho,Wo,C]}.
 
@@ -77,29 +88,30 @@ def _one(log_w, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types.
       vx=pv[:, 0], vy=pv[:, 1],
       vz=pv[:, 2], area=jnp.zeros_like(pre_boxes.depth), cls=pre_boxes.cls,
       valid=ok & pre_boxes.mask)
-  w = weights(log_w)
+  w = weights(params)
   costs = association.pair_costs(
       jax.tree.map(lambda x: x[:, None], dets), jax.tree.map(lambda x: x[None, :], tracks),
       w['alpha'], w['beta'], w['delta'], gate='radius', radius=jnp.inf)
-  p = association.soft_match(costs, 1.0, w['unmatched_cost'], method='softmin')  # [O, O'+1]
+  log_p = association.soft_match(costs, 1.0, w['unmatched_cost'], method='softmin',
+                                 log=True)                                    # [O, O'+1]
   same = ((boxes.track_id[:, None] == pre_boxes.track_id[None, :]) & tracks.valid[None, :]
           & (boxes.track_id[:, None] >= 0))
   target = jnp.where(same.any(1), jnp.argmax(same, axis=1), same.shape[1])
-  ll = jnp.log(jnp.take_along_axis(p, target[:, None], axis=1)[:, 0] + 1e-12)
+  ll = jnp.take_along_axis(log_p, target[:, None], axis=1)[:, 0]
   return jnp.sum(jnp.where(dets.valid, ll, 0.0)), jnp.sum(dets.valid)
 
 
-def association_loss(log_weights, outputs, targets: types.Targets, batch: types.Batch,
+def association_loss(params, outputs, targets: types.Targets, batch: types.Batch,
                      input_hw, down_ratio: int) -> jax.Array:
   """[] mean cross-entropy over the batch's objects.
 
-  log_weights: [4] (see `weights`); outputs: {name: [B,Ho,Wo,C]} raw heads (tracking, a depth
+  params: [4] the association parameters (`init_params`, `weights`); outputs: {name: [B,Ho,Wo,C]} raw heads (tracking, a depth
   head and velocity are read); targets: Targets [B,...] of `batch`; input_hw: (Hi, Wi).
   The tracks' depths are moved by their velocity over batch.pre_dt (0 when it is None).
   """
   one = lambda *a: _one(*a, input_hw, down_ratio)
   pre_dt = batch.pre_dt if batch.pre_dt is not None else jnp.zeros_like(batch.aug_scale)
   ll, n = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0, 0, 0))(
-      log_weights, outputs, targets, batch.boxes, batch.pre_boxes, batch.frame.trans_input,
+      params, outputs, targets, batch.boxes, batch.pre_boxes, batch.frame.trans_input,
       batch.aug_scale, pre_dt)
   return -jnp.sum(ll) / jnp.maximum(jnp.sum(n), 1)

@@ -126,8 +126,8 @@ def pair_loss(log_w, dets, tracks, target):
 
   def one(d, t, y):
     costs = association.pairwise_costs(d, t, alpha, beta, delta, gate='radius', radius=1e4)
-    p = association.soft_match(costs, 1.0, log_w[3], method='softmin')   # [K, M+1]
-    ll = jnp.log(jnp.take_along_axis(p, y[:, None], axis=1)[:, 0] + 1e-12)
+    log_p = association.soft_match(costs, 1.0, log_w[3], method='softmin', log=True)
+    ll = jnp.take_along_axis(log_p, y[:, None], axis=1)[:, 0]                 # [K]
     return jnp.sum(jnp.where(d.valid, ll, 0.0)), jnp.sum(d.valid)
 
   ll, n = jax.vmap(one)(dets, tracks, target)

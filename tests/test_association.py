@@ -241,3 +241,16 @@ def test_streamed_greedy_under_nested_vmap_and_alone():
   alone = association.greedy_associate(*jax.tree.map(lambda x: x[4], (dets, tracks)),
                                        1.0, 0.0, 0.0)
   np.testing.assert_array_equal(alone, flat[4])
+
+
+@pytest.mark.parametrize('method', ['sinkhorn', 'softmin'])
+def test_soft_match_log_is_the_log_of_the_probabilities(method):
+  rng = np.random.default_rng(5)
+  d, t, _ = pad_case(random_case(rng, 6, 7, 60.0), k=8, m=8, rng=rng)
+  c = association.pairwise_costs(d, t, 1.0, 0.0, 0.0, gate='radius', radius=40.0)
+  p = association.soft_match(c, 50.0, 400.0, method=method)
+  log_p = association.soft_match(c, 50.0, 400.0, method=method, log=True)
+  np.testing.assert_allclose(np.exp(log_p), p, rtol=1e-5, atol=1e-7)
+  # Far below float32's smallest probability the log stays finite (a loss keeps its gradient).
+  far = association.soft_match(c, 1e-3, 400.0, method=method, log=True)
+  assert np.all(np.isfinite(np.asarray(far)[np.asarray(d.valid)]))

@@ -74,7 +74,7 @@ def test_oracle_heads_make_the_true_matches_certain(cfg_batch):
   assert tracked >= 4, 'the batch must hold objects seen in the previous frame'
   # alpha 1 px^-2, beta and delta 0.01: between the two frames (up to 1.5 s apart) objects
   # accelerate, and the ego's own motion shifts every camera-frame depth.
-  sharp = jnp.asarray([0.0, np.log(0.01), np.log(0.01), 5.0], jnp.float32)
+  sharp = jnp.asarray([0.0, np.log(0.01), np.log(0.01), 5.0]) / association_loss.LOG_SCALE
   oracle = _oracle_outputs(cfg, targets, batch)
   good = float(_loss(cfg, sharp, oracle, targets, batch))
   assert good < 0.05, good
@@ -88,7 +88,7 @@ def test_gradients_reach_the_weights_and_the_heads(cfg_batch):
   oracle = _oracle_outputs(cfg, targets, batch)
   noisy = {k: v + 0.5 * jax.random.normal(jax.random.PRNGKey(i), v.shape) * (v != 0)
            for i, (k, v) in enumerate(oracle.items())}
-  log_w = association_loss.init_log_weights(cfg.track)
+  log_w = association_loss.init_params(cfg.track)
   g_w, g_out = jax.jit(jax.grad(
       lambda w, out: association_loss.association_loss(
           w, out, targets, batch, (cfg.data.input_h, cfg.data.input_w), cfg.data.down_ratio),
@@ -107,9 +107,9 @@ def test_train_forward_adds_the_term_and_track_uses_the_learned_weights(cfg_batc
   terms = jax.jit(lambda p, s, b: task.eval_fn(p, s, b))(params, stats, batch)
   assert np.isfinite(float(terms['association'])) and float(terms['association']) > 0
   # `cftrack track` takes the weights from params['association'] and gives the network the rest.
-  log_w = jnp.log(jnp.asarray([2.0, 30.0, 7.0])).tolist() + [4.0]
+  log_w = np.asarray(np.log([2.0, 30.0, 7.0]).tolist() + [4.0]) / association_loss.LOG_SCALE
   variables = {'params': {**params, association_loss.PARAMS_KEY: {
-      'log_weights': np.asarray(log_w, np.float32)}}, 'batch_stats': stats}
+      'log_weights': log_w.astype(np.float32)}}, 'batch_stats': stats}
   tcfg, net_vars = track_lib.use_learned_weights(cfg, variables)
   assert (tcfg.track.alpha, tcfg.track.beta, tcfg.track.delta) == pytest.approx((2, 30, 7),
                                                                                 rel=1e-5)

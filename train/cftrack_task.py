@@ -65,7 +65,7 @@ def make_task(config) -> trainer.Task:
     params = variables['params']
     if _assoc_weight(config):
       params = {**params, association_loss.PARAMS_KEY: {
-          'log_weights': association_loss.init_log_weights(config.track)}}
+          'log_weights': association_loss.init_params(config.track)}}
     return params, variables.get('batch_stats', {})
 
   def loss_fn(params, batch_stats, batch, rng, train=True):
