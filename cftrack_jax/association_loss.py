@@ -3,7 +3,7 @@
 A training example already holds a frame pair (CenterTrack's previous image and its ground
 truth, `Batch.pre_boxes`). Each current object is a detection as the tracker would see it, made
 of the network's own outputs at the object's peak: where it was one frame ago (the peak plus the
-predicted displacement `tracking`), its predicted depth (`dep`) and velocity (`velocity`). The
+predicted displacement `tracking`), its depth (`dep_sec`, else `dep`) and velocity. The
 previous frame's objects are the tracks, at their ground truth. The row softmin of
 `association.soft_match` over the cost alpha |dp|^2 + beta dd^2 + delta |dv|^2 (temperature 1,
 a learned dustbin cost for the objects without a previous sighting) gives each detection a

@@ -61,3 +61,29 @@ def synth_root() -> pathlib.Path:
 def synth_nusc(synth_root):
   from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
   return NuScenes('v1.0-mini', str(synth_root), verbose=False)
+
+
+@pytest.fixture(scope='session')
+def small_cfg_factory(synth_root, tmp_path_factory):
+  """configs/synthetic_small.py on the synthetic world, its cache converted once per session,
+  pre_hm disturbances off (deterministic targets): call it for a fresh config to modify."""
+  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.data import convert  # pylint: disable=g-import-not-at-top
+
+  def make():
+    cfg = synthetic_small.get_config()
+    cfg.dataroot, cfg.version = str(synth_root), 'v1.0-mini'
+    cfg.data.aug.hm_disturb = cfg.data.aug.lost_disturb = cfg.data.aug.fp_disturb = 0.0
+    return cfg
+
+  cache_dir = tmp_path_factory.mktemp('small_cache')
+  cfg = make()
+  convert.convert(cfg.dataroot, cfg.version, cache_dir, cfg.data.cameras, cfg.data,
+                  progress=False)
+
+  def factory():
+    cfg = make()
+    cfg.cache_dir = str(cache_dir)
+    return cfg
+
+  return factory

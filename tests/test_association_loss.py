@@ -9,9 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import synthetic_small
 from cftrack_jax import association_loss
-from cftrack_jax.data import convert
 from cftrack_jax.data import pipeline
 from cftrack_jax.data import targets as targets_lib
 from eval import track as track_lib
@@ -19,15 +17,10 @@ from train import cftrack_task
 
 
 @pytest.fixture(scope='module')
-def cfg_batch(synth_root, tmp_path_factory):
-  cfg = synthetic_small.get_config()
-  cfg.dataroot, cfg.version = str(synth_root), 'v1.0-mini'
-  cfg.cache_dir = str(tmp_path_factory.mktemp('cache'))
+def cfg_batch(small_cfg_factory):
+  cfg = small_cfg_factory()
   cfg.batch_size = 4
-  cfg.data.aug.hm_disturb = cfg.data.aug.lost_disturb = cfg.data.aug.fp_disturb = 0.0
   cfg.loss.association = 1.0
-  convert.convert(cfg.dataroot, cfg.version, cfg.cache_dir, cfg.data.cameras, cfg.data,
-                  progress=False)
   it = pipeline.make_train_iterator(cfg, cfg.cache_dir, split='all', train=False, num_epochs=1,
                                     shard_index=0, shard_count=1)
   batch = jax.tree.map(jnp.asarray, next(iter(it)))

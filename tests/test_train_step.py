@@ -8,8 +8,6 @@ import jax
 import numpy as np
 import pytest
 
-from configs import synthetic_small
-from cftrack_jax.data import convert
 from cftrack_jax.data import pipeline
 from train import cftrack_task
 from train import sharding
@@ -17,15 +15,10 @@ from train import trainer
 
 
 @pytest.fixture(scope='module')
-def small_cfg(synth_root, tmp_path_factory):
-  cfg = synthetic_small.get_config()
-  cfg.dataroot, cfg.version = str(synth_root), 'v1.0-mini'
-  cfg.cache_dir = str(tmp_path_factory.mktemp('cache'))
+def small_cfg(small_cfg_factory):
+  cfg = small_cfg_factory()
   cfg.batch_size = 2
   cfg.learning_rate = 2e-3
-  cfg.data.aug.hm_disturb = cfg.data.aug.lost_disturb = cfg.data.aug.fp_disturb = 0.0
-  convert.convert(cfg.dataroot, cfg.version, cfg.cache_dir, cfg.data.cameras, cfg.data,
-                  progress=False)
   return cfg
 
 
