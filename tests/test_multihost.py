@@ -72,7 +72,8 @@ def two_hosts(tmp_path_factory):
   one-process baseline meanwhile, then waits for the jobs."""
   tmp = tmp_path_factory.mktemp('multihost')
   jobs = {'full': _start_job(tmp / 'two_hosts'),
-          'timed': _start_job(tmp / 'timed', 'train.max_minutes=0.0001', 'toy.delay=0.05')}
+          'timed': _start_job(tmp / 'timed', 'train.max_minutes=0.0001', 'toy.delay=0.05',
+                              'toy.uneven_val=true')}
   cfg = config_util.apply_overrides(toy_task.get_config(), [])
   trainer.train(cfg, tmp / 'one', toy_task.make_task(cfg))
   done = {name: _wait_job(procs) for name, procs in jobs.items()}
@@ -110,8 +111,11 @@ def test_two_hosts_log_once_and_validate_on_the_whole_batch(two_hosts):
 def test_two_hosts_stop_together_on_the_time_limit(two_hosts):
   # Each host measures its own clock and host 0's decision is broadcast (a host that stopped
   # alone would leave the other hanging in the next collective): the job stops early, cleanly.
+  # Its hosts also hold different numbers of validation batches (toy.uneven_val): they validate
+  # on the batches all of them have, instead of one waiting for the other's extra collective.
   for code, log in zip(two_hosts['timed_codes'], two_hosts['timed_logs']):
     assert code == 0, log
   assert 'train.max_minutes=0.0001 reached' in two_hosts['timed_logs'][0]
   steps = sorted(int(p.name) for p in (two_hosts['timed'] / 'checkpoints').iterdir())
   assert steps and steps[-1] < two_hosts['cfg'].total_steps
+  assert steps[-1] in metrics.read_jsonl(two_hosts['timed'] / 'metrics.jsonl')['val']

@@ -48,6 +48,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.delay = 0.0          # seconds of sleep per batch (so a test can kill the run mid-way)
   t.val_batches = 2
   t.grain = False        # read through a grain DataLoader instead of ToyIterator
+  t.uneven_val = False   # host 1 has one validation batch fewer (multi-host tests)
   return c
 
 
@@ -167,8 +168,9 @@ def model_fns(extra: bool):
 def make_val_batches(cfg) -> list[dict]:
   """This host's parts of the validation batches."""
   host, hosts = jax.process_index(), jax.process_count()
+  count = cfg.toy.val_batches - (1 if cfg.toy.uneven_val and host == 1 else 0)
   return [make_batch(cfg.seed + 1000, host_first(i, cfg.batch_size, host, hosts),
-                     cfg.batch_size // hosts) for i in range(cfg.toy.val_batches)]
+                     cfg.batch_size // hosts) for i in range(count)]
 
 
 def make_task(cfg: ml_collections.ConfigDict) -> trainer.Task:

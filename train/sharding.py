@@ -60,6 +60,14 @@ def all_hosts_agree(flag: bool) -> bool:
   return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag, np.bool_)))
 
 
+def all_hosts_min(n: int) -> int:
+  """The smallest `n` over the hosts (a gather when there are several): e.g. how many
+  validation batches every host has, so that all run the same number of collectives."""
+  if jax.process_count() == 1:
+    return int(n)
+  return int(np.min(multihost_utils.process_allgather(np.asarray(n, np.int32))))
+
+
 def make_mesh() -> Mesh:
   """A 1-D mesh named 'data' over all devices of all processes."""
   return Mesh(np.asarray(jax.devices()), ('data',))

@@ -378,6 +378,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
     t_start = time.perf_counter()
     validate = task.eval_fn is not None and task.make_val_batches is not None
     val_batches = task.make_val_batches(config) if validate else []
+    # Hosts' shards can hold different numbers of batches; each validation step is a collective.
+    val_batches = val_batches[:sharding.all_hosts_min(len(val_batches))]
     term_names: list[str] = []
     pending = _Pending()
     for step in range(start + 1, total_steps + 1):
