@@ -92,13 +92,23 @@ def _one(params, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types
   costs = association.pair_costs(
       jax.tree.map(lambda x: x[:, None], dets), jax.tree.map(lambda x: x[None, :], tracks),
       w['alpha'], w['beta'], w['delta'], gate='radius', radius=jnp.inf)
-  log_p = association.soft_match(costs, 1.0, w['unmatched_cost'], method='softmin',
-                                 log=True)                                    # [O, O'+1]
   same = ((boxes.track_id[:, None] == pre_boxes.track_id[None, :]) & tracks.valid[None, :]
           & (boxes.track_id[:, None] >= 0))
   target = jnp.where(same.any(1), jnp.argmax(same, axis=1), same.shape[1])
+  return match_log_likelihood(costs, target, w['unmatched_cost'], dets.valid)
+
+
+def match_log_likelihood(costs: association.Costs, target, unmatched_cost, valid):
+  """(summed log-likelihood [], rows []) of the true matches under the row softmin.
+
+  costs: Costs [K,M]; target: [K] i32 each row's true column (M = the dustbin, unmatched);
+  unmatched_cost: [] the dustbin's cost; valid: [K] bool the rows that count. Temperature 1:
+  the weights inside the costs carry the scale.
+  """
+  log_p = association.soft_match(costs, 1.0, unmatched_cost, method='softmin',
+                                 log=True)                                    # [K, M+1]
   ll = jnp.take_along_axis(log_p, target[:, None], axis=1)[:, 0]
-  return jnp.sum(jnp.where(dets.valid, ll, 0.0)), jnp.sum(dets.valid)
+  return jnp.sum(jnp.where(valid, ll, 0.0)), jnp.sum(valid)
 
 
 def association_loss(params, outputs, targets: types.Targets, batch: types.Batch,

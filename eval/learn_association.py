@@ -34,6 +34,7 @@ import numpy as np
 import optax
 
 from cftrack_jax import association
+from cftrack_jax import association_loss
 from cftrack_jax import tracking
 from cftrack_jax import types
 
@@ -126,9 +127,7 @@ def pair_loss(log_w, dets, tracks, target):
 
   def one(d, t, y):
     costs = association.pairwise_costs(d, t, alpha, beta, delta, gate='radius', radius=1e4)
-    log_p = association.soft_match(costs, 1.0, log_w[3], method='softmin', log=True)
-    ll = jnp.take_along_axis(log_p, y[:, None], axis=1)[:, 0]                 # [K]
-    return jnp.sum(jnp.where(d.valid, ll, 0.0)), jnp.sum(d.valid)
+    return association_loss.match_log_likelihood(costs, y, log_w[3], d.valid)
 
   ll, n = jax.vmap(one)(dets, tracks, target)
   return -jnp.sum(ll) / jnp.sum(n)
