@@ -1,7 +1,10 @@
 """The `cftrack` command line: one subcommand per stage (see README.md for every flag).
 
 Each subcommand's work lives in its module's `run(args) -> int`; this file only parses flags and
-imports that module lazily, so `cftrack synth` never pays for importing JAX.
+imports that module lazily, so `cftrack synth` never pays for importing JAX. The project's own
+errors (bad input: a data file, config, checkpoint or results file; see _ERRORS) raised by any
+subcommand are printed here as one line, `cftrack <command>: error: <message>`, with exit status
+2; `cftrack --debug <command> ...` shows their traceback instead.
 """
 
 from __future__ import annotations
@@ -21,6 +24,20 @@ _COMMANDS = {
     'viz': ('cftrack_jax.viz', "draw one scene's tracks: camera + BEV frames and a video"),
     'bench': ('eval.bench', 'benchmarks against the reference procedures'),
 }
+# The project's error types (module, class name): bad input, printed as one line. Only a class
+# whose module is imported can have been raised, so none is imported to catch it.
+_ERRORS = (
+    ('cftrack_jax.data.nuscenes_reader', 'DataError'),
+    ('cftrack_jax.file_detections', 'DetectionsFileError'),
+    ('cftrack_jax.export', 'ExportError'),
+    ('cftrack_jax.viz', 'VizError'),
+    ('train.config_util', 'ConfigError'),
+    ('train.checkpoint', 'CheckpointError'),
+    ('train.trainer', 'TrainError'),
+    ('eval.track', 'TrackError'),
+    ('eval.validate', 'ResultsError'),
+    ('eval.bench', 'BenchError'),
+)
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -31,7 +48,10 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
   p.add_argument('--out', required=True, help='dataset root to write (DIR/v1.0-mini, ...)')
   p.add_argument('--scenes', type=int, default=10, help='number of scenes (default 10)')
   p.add_argument('--samples-per-scene', type=int, default=20,
-                 help='key frames per scene at 2 Hz (default 20)')
+                 help='key frames per scene at 2 Hz (default 20), give or take the spread')
+  p.add_argument('--length-spread', type=int, default=1,
+                 help='scenes differ in length by up to this many key frames, as nuScenes '
+                 'scenes do (default 1; 0: all equal)')
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',),
                  help='comma-separated camera channels (default CAM_FRONT)')
   p.add_argument('--seed', type=int, default=0)
@@ -42,8 +62,9 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
   p.add_argument('--version', default='v1.0-mini')
   p.add_argument('--out', required=True, help='cache folder (one file per sample and camera)')
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',))
-  p.add_argument('--config', default='configs/synthetic_small.py',
-                 help='config whose data fields (sweeps, max_pc, ...) the cache follows')
+  p.add_argument('--config', default=None,
+                 help='config whose data fields (sweeps, max_pc, ...) the cache follows '
+                 '(default: the installed configs/synthetic_small.py)')
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
@@ -123,6 +144,8 @@ _OVERRIDES = ('train', 'track')
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(prog='cftrack', description=__doc__.splitlines()[0],
                                    allow_abbrev=False)
+  parser.add_argument('--debug', action='store_true',
+                      help="show the Python traceback of an error (give it before the command)")
   sub = parser.add_subparsers(dest='command', required=True)
   for name, (_, help_text) in _COMMANDS.items():
     _ADDERS[name](sub.add_parser(name, help=help_text, description=help_text))
@@ -138,13 +161,38 @@ def main(argv: list[str] | None = None) -> int:
   if unknown or (overrides and args.command not in _OVERRIDES):
     parser.error(f'unrecognized arguments: {" ".join(unknown or overrides)}')
   args.overrides = overrides
+  try:
+    return _dispatch(args, argv[argv.index(args.command) + 1:])
+  except Exception as e:  # pylint: disable=broad-except
+    if args.debug or not isinstance(e, _project_errors()):
+      raise
+    _close_progress_bars()
+    print(f'cftrack {args.command}: error: {e}', file=sys.stderr)
+    return 2
+
+
+def _dispatch(args: argparse.Namespace, command_argv: list[str]) -> int:
+  """Runs the subcommand; command_argv: the arguments after its name."""
   module = importlib.import_module(_COMMANDS[args.command][0])
   if args.command == 'train':  # the trainer parses its own command line (multi-host flags)
-    return int(module.main(argv[1:]) or 0)
+    return int(module.main(command_argv, debug=args.debug) or 0)
   code = int(module.run(args) or 0)
   if args.command == 'eval' and args.ablation and code == 0:
     code = int(importlib.import_module('eval.ablation').run(args) or 0)
   return code
+
+
+def _project_errors() -> tuple[type[BaseException], ...]:
+  """The classes of _ERRORS among the imported modules."""
+  found = (getattr(sys.modules.get(module), name, None) for module, name in _ERRORS)
+  return tuple(cls for cls in found if cls is not None)
+
+
+def _close_progress_bars() -> None:
+  """Closes any live tqdm bar, so that its line does not follow the error line."""
+  tqdm = sys.modules.get('tqdm')
+  for bar in list(getattr(getattr(tqdm, 'tqdm', None), '_instances', ())):
+    bar.close()
 
 
 if __name__ == '__main__':

@@ -12,7 +12,10 @@ Host side, NumPy.
 from __future__ import annotations
 
 import json
+import math
 import pathlib
+import sys
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 from pyquaternion import Quaternion
@@ -21,6 +24,9 @@ from cftrack_jax import geometry
 from cftrack_jax import types
 
 MIN_DEPTH = 0.5   # m: boxes closer to the camera plane than this are not projected
+# | |q| - 1 | allowed for a box's rotation quaternion: float32 round trips stay far below it, a
+# zero or unnormalised quaternion does not (the same tolerance as eval/validate.py).
+QUATERNION_TOL = 1e-3
 
 
 class DetectionsFileError(ValueError):
@@ -28,7 +34,14 @@ class DetectionsFileError(ValueError):
 
 
 def load_results(path) -> dict:
-  """{sample_token: [box, ...]} of a nuScenes detection submission."""
+  """{sample_token: [box, ...]} of a nuScenes detection submission, every box checked.
+
+  A box needs `translation` (3 finite numbers, global m), `size` (3 finite numbers > 0, w l h
+  in m), `rotation` (a unit quaternion w x y z: |norm - 1| <= QUATERNION_TOL), `detection_name`
+  (one of the 10 classes) and `detection_score` (a number in [0, 1]); `velocity`, when given,
+  is 2 numbers (NaN = unknown, read as 0). Anything else is a DetectionsFileError naming the
+  file, the sample token, the box index, the field and its value (eval/validate.py's wording).
+  """
   path = pathlib.Path(path)
   try:
     data = json.loads(path.read_text())
@@ -37,14 +50,84 @@ def load_results(path) -> dict:
   if not isinstance(data, dict) or not isinstance(data.get('results'), dict):
     raise DetectionsFileError(f'{path}: no "results" mapping of sample tokens to boxes')
   for token, boxes in data['results'].items():
+    if not isinstance(boxes, list):
+      raise DetectionsFileError(f'{path}: results[{token!r}] = {_show(boxes)}: must be a list '
+                                'of boxes')
     for i, b in enumerate(boxes):
+      where = f'{path}: results[{token!r}][{i}]'
+      if not isinstance(b, dict):
+        raise DetectionsFileError(f'{where} = {_show(b)}: a box must be an object')
       for field in ('translation', 'size', 'rotation', 'detection_name', 'detection_score'):
         if field not in b:
-          raise DetectionsFileError(f'{path}: results[{token!r}][{i}] has no {field!r}')
-      if b['detection_name'] not in types.DETECTION_CLASSES:
-        raise DetectionsFileError(f'{path}: results[{token!r}][{i}].detection_name = '
-                                  f'{b["detection_name"]!r} is not a detection class')
+          raise DetectionsFileError(f'{where} has no {field!r}')
+      problem = next(_box_problems(b), None)
+      if problem is not None:
+        field, why = problem
+        raise DetectionsFileError(f'{where}.{field} = {_show(b[field])}: {why}')
   return data['results']
+
+
+def check_tokens(results: dict, split_tokens: Iterable[str], path) -> dict:
+  """`results` after checking its sample tokens against the tracked split's.
+
+  A file none of whose tokens is in the split (another split or dataset) is a
+  DetectionsFileError; tokens of other samples are counted and reported on one warning line
+  on stderr (their boxes are not tracked). Returns `results`.
+  """
+  split = set(split_tokens)
+  foreign = [t for t in results if t not in split]
+  if len(foreign) == len(results):
+    raise DetectionsFileError(
+        f'{path}: none of its {len(results)} sample tokens is in the split ({len(split)} '
+        f'samples){": " + _first(foreign) if foreign else ""}; is it for another split or '
+        'dataset (--split, --dataroot)?')
+  if foreign:
+    print(f'warning: {path}: {len(foreign)} of its {len(results)} sample tokens are not in the '
+          f'split and are ignored: {_first(foreign)}', file=sys.stderr)
+  return results
+
+
+def _number(x) -> bool:
+  return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _vector(v, n: int, finite: bool = True) -> bool:
+  """True if v is a list of n numbers (finite ones, unless finite=False: NaN allowed)."""
+  return (isinstance(v, (list, tuple)) and len(v) == n and all(_number(x) for x in v)
+          and all(math.isfinite(x) or (not finite and math.isnan(x)) for x in v))
+
+
+def _box_problems(b: dict) -> Iterator[tuple[str, str]]:
+  """Yields (field, why) for each bad value of a box that has every required field."""
+  if not _vector(b['translation'], 3):
+    yield 'translation', 'must be 3 finite numbers (global x, y, z in m)'
+  if not _vector(b['size'], 3):
+    yield 'size', 'must be 3 finite numbers (w, l, h in m)'
+  elif min(b['size']) <= 0:
+    yield 'size', 'every extent must be > 0'
+  q = b['rotation']
+  if not _vector(q, 4):
+    yield 'rotation', 'must be a quaternion of 4 finite numbers (w, x, y, z)'
+  elif abs(math.sqrt(sum(c * c for c in q)) - 1) > QUATERNION_TOL:
+    yield 'rotation', (f'not a unit quaternion (norm {math.sqrt(sum(c * c for c in q)):.6g}, '
+                       f'allowed 1 +- {QUATERNION_TOL:g})')
+  if b['detection_name'] not in types.DETECTION_CLASSES:
+    yield 'detection_name', 'is not a detection class'
+  score = b['detection_score']
+  if not (_number(score) and math.isfinite(score) and 0 <= score <= 1):
+    yield 'detection_score', 'must be a number in [0, 1]'
+  if 'velocity' in b and not _vector(b['velocity'], 2, finite=False):
+    yield 'velocity', 'must be 2 numbers (global vx, vy in m/s; NaN = unknown)'
+
+
+def _show(value, limit: int = 80) -> str:
+  text = repr(value)
+  return text if len(text) <= limit else text[:limit - 3] + '...'
+
+
+def _first(tokens: list[str], show: int = 5) -> str:
+  more = f', ... (+{len(tokens) - show} more)' if len(tokens) > show else ''
+  return ', '.join(tokens[:show]) + more
 
 
 def frame_detections(boxes: list[dict], calib, cam_to_ego, ego_to_global, image_wh,

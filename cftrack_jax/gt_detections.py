@@ -19,7 +19,8 @@ matching lets a new object near a parked row take a neighbour's track). Noise (`
 * fp: the expected number of false boxes per frame (each of `num_fp_slots` slots fires with
   probability fp / num_fp_slots): a random position, the size and class of a random true box (a
   car's if there is none), depth 5..50 m, zero velocity and displacement;
-* seed: the random stream; the key of a frame is fold_in(key(seed, 'rbg'), extra.index).
+* seed: the random stream; the key of a frame is fold_in(key(seed), extra.index) (threefry:
+  the same draws whatever the scene batch, vmapped or not, unlike 'rbg').
 
 True boxes score 0.9 + 0.1 u and false boxes 0.3 + 0.6 u (u uniform), so high-score detections
 are mostly true; the slots are sorted by descending score as the decoder's are.
@@ -115,7 +116,7 @@ def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) 
   o, f = b.mask.shape[0], noise.num_fp_slots
   # One uniform draw for everything, normals by Box-Muller: on CPU each random op compiles its
   # own generator kernel, and the scene scan is compiled once per shape anyway.
-  key = jax.random.fold_in(jax.random.key(noise.seed, impl='rbg'), extra.index)
+  key = jax.random.fold_in(jax.random.key(noise.seed, impl='threefry2x32'), extra.index)
   uni = jax.random.uniform(key, (2 * o + 7 * f + 8 * o,), minval=1e-7, maxval=1.0)
   u1, u2 = uni[2 * o + 7 * f:].reshape(2, 4 * o)
   radius = jnp.sqrt(-2.0 * jnp.log(u1))

@@ -30,7 +30,8 @@ Conventions that differ from the flags of CenterTrack's code:
   default max_age there are none).
 
 `track_scene` is one `lax.scan` over the (padded) frames of a scene; padded frames (frame.valid
-False) leave the state untouched and report nothing. `track_scenes` vmaps it over scenes and
+False) leave the state untouched, detect nothing (`step` masks detect_fn's output) and report
+nothing. `track_scenes` vmaps it over scenes and
 cameras; `track_scene_loop` runs the same jitted `step` from Python, frame by frame.
 """
 
@@ -252,6 +253,10 @@ def step(detect_fn: DetectFn, params, state: types.TrackState, frame: types.Fram
   if dets.score.ndim != 1:
     raise ValueError(f'detect_fn must return unbatched Detections [K], got score shape '
                      f'{dets.score.shape}')
+  # A padding frame detects nothing, whatever detect_fn made of it (the network on a zero
+  # image, false positives of perturbed ground truth, a file's boxes): masked here, once, so
+  # that the recorded detections, the exports and the replays all see an empty frame.
+  dets = dets.replace(valid=dets.valid & frame.valid)
   new, out = update(state, dets, frame, cfg)
   return (new, (out, dets)) if return_detections else (new, out)
 

@@ -683,7 +683,7 @@ def run(args) -> int:
   CAM_FRONT) and, when present, args.max_frames, args.with_gt, args.fmt. Bad input prints one
   line naming it and returns 2.
   """
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.data import nuscenes_reader  # pylint: disable=g-import-not-at-top
   cameras = getattr(args, 'cameras', None) or ('CAM_FRONT',)
   if isinstance(cameras, str):
     cameras = tuple(c for c in cameras.split(',') if c)
@@ -693,7 +693,7 @@ def run(args) -> int:
     tables = pathlib.Path(args.dataroot) / version
     if not (tables / 'scene.json').is_file():
       raise VizError(f'no nuScenes tables at {tables} (check --dataroot and --version)')
-    nusc = NuScenes(version, str(args.dataroot), verbose=False)
+    nusc = nuscenes_reader.load_nuscenes(version, args.dataroot)
     written = render_scene(nusc, results, args.scene, args.out, cameras=cameras,
                            max_frames=getattr(args, 'max_frames', None),
                            with_gt=getattr(args, 'with_gt', True),

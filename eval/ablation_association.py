@@ -187,8 +187,7 @@ def evaluate_tracking(results: dict, dataroot, version: str, eval_set: str, out_
     ev = TrackingEval(cfg, path, eval_set, str(out_dir), version, str(dataroot), verbose=False)
     if restrict is not None:
       if nusc is None:
-        from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-        nusc = NuScenes(version, str(dataroot), verbose=False)
+        nusc = nuscenes_reader.load_nuscenes(version, dataroot)
       gt = load_gt(nusc, eval_set, TrackingBox, verbose=False)
       gt = filter_eval_boxes(nusc, add_center_dist(nusc, gt), cfg.class_range, verbose=False)
       kept = EvalBoxes()
@@ -480,7 +479,6 @@ def _floats(text: str) -> tuple[float, ...]:
 
 def run_study(args) -> int:
   """The --study entry point: writes args.out (JSON) and args.out with .md, prints the tables."""
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
   noise = dict(STUDY_NOISE)
   if args.noise:
     noise = _parse_noise(args.noise)
@@ -496,12 +494,12 @@ def run_study(args) -> int:
       with open(args.cache) as f:
         _RUNS.update(json.load(f))
     os.makedirs(os.path.dirname(os.path.abspath(args.cache)), exist_ok=True)
-  synth = NuScenes(args.version, args.synth, verbose=False)
+  synth = nuscenes_reader.load_nuscenes(args.version, args.synth)
   train = prepare('synthetic mini_train', synth, 'mini_train')
   heldout = [prepare('synthetic mini_val', synth, 'mini_val')]
   if args.real:
     heldout.append(prepare('real scene-0916 (CAM_FRONT)',
-                           NuScenes(args.version, args.real, verbose=False), 'mini_val'))
+                           nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val'))
   report = study(train, heldout, seeds, noise, grid, _floats(args.center_px), search_seeds,
                  log=log)
   report['command'] = 'python -m eval.ablation_association ' + ' '.join(args.argv)
@@ -555,7 +553,6 @@ def build_parser():
 
 def main(argv=None) -> int:
   """python -m eval.ablation_association --root ROOT [--root ...] [--json FILE] | --study ..."""
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
   argv = sys.argv[1:] if argv is None else list(argv)
   p = build_parser()
   args = p.parse_args(argv)
@@ -567,7 +564,7 @@ def main(argv=None) -> int:
   noise = _parse_noise(args.noise or 'center_px=4,depth_m=1,velocity_mps=0.5,drop=0.1,fp=1')
   all_reports = {}
   for root in args.root:
-    nusc = NuScenes(args.version, root, verbose=False)
+    nusc = nuscenes_reader.load_nuscenes(args.version, root)
     cams = sorted({sd['channel'] for sd in nusc.sample_data if sd['channel'].startswith('CAM')})
     with tempfile.TemporaryDirectory() as tmp:
       all_reports[root] = ablation(nusc, root, args.version, args.split, cams, tmp, noise)

@@ -39,10 +39,10 @@ def bench_data(dataroot: str | os.PathLike | None = None, version: str = 'v1.0-m
     batch_size: override the configs' batch sizes; configs: name -> config path.
   Returns: flat dict of floats (see the module docstring).
   """
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.data import convert, pipeline  # pylint: disable=g-import-not-at-top
+  # pylint: disable-next=g-import-not-at-top
+  from cftrack_jax.data import convert, nuscenes_reader, pipeline
   dataroot = pathlib.Path(dataroot or default_dataroot())
-  nusc = NuScenes(version, str(dataroot), verbose=False)
+  nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   out = {}
   for name, path in (configs or CONFIGS).items():
     cfg = convert.load_config(str(path))

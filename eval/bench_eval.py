@@ -30,6 +30,7 @@ from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.tracking.utils import category_to_tracking_name
 from nuscenes.nuscenes import NuScenes
 
+from cftrack_jax.data import nuscenes_reader
 from eval import bench
 from eval import evaluate as ev_lib
 from eval import validate
@@ -93,7 +94,7 @@ def bench_eval(quick: bool = False, processes: int | None = None) -> dict:
   """
   scenes, samples = SIZES[bool(quick)]
   root = bench.synthetic_root(scenes, samples)
-  nusc = NuScenes('v1.0-mini', str(root), verbose=False)
+  nusc = nuscenes_reader.load_nuscenes('v1.0-mini', root)
   tokens = validate.split_sample_tokens(nusc, SPLIT)
   results = gt_tracking_results(nusc, tokens)
   with tempfile.TemporaryDirectory(dir=root.parent) as tmp:

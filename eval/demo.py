@@ -17,10 +17,9 @@ import json
 import pathlib
 import time
 
-from nuscenes.nuscenes import NuScenes
-
 from configs import synthetic_small
 from cftrack_jax import viz
+from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import synth
 from eval import ablation
 from eval import evaluate
@@ -76,7 +75,7 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   print(ablation.format_table(table))
 
   scene = json.loads((results / 'run.json').read_text())['scenes'][0]
-  nusc = NuScenes(version, str(data), verbose=False)
+  nusc = nuscenes_reader.load_nuscenes(version, data)
   pictures = viz.render_scene(nusc, results / 'tracking_results.json', scene,
                               work / 'pictures', fmt='gif')
   out = dict(metrics=metrics, ablation=table, timing=timing,

@@ -49,6 +49,7 @@ from nuscenes.eval.tracking.data_classes import (
 from nuscenes.eval.tracking.evaluate import TrackingEval
 from nuscenes.nuscenes import NuScenes
 
+from cftrack_jax.data import nuscenes_reader
 from eval import summary as summary_lib
 from eval import validate
 from eval.validate import ResultsError
@@ -115,7 +116,7 @@ def evaluate(results_dir: str | os.PathLike, dataroot: str | os.PathLike, versio
   if not paths:
     raise ResultsError(f'{results_dir}: holds neither {" nor ".join(RESULT_FILES.values())}')
   if nusc is None:
-    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+    nusc = nuscenes_reader.load_nuscenes(version, dataroot, verbose=verbose)
   elif (nusc.version, os.path.abspath(nusc.dataroot)) != (version, os.path.abspath(dataroot)):
     raise ValueError(f'the NuScenes given is {nusc.version} at {nusc.dataroot}, not {version} '
                      f'at {dataroot}')

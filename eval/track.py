@@ -61,13 +61,22 @@ class TrackError(ValueError):
 # ----------------------------------------------------------------------------- inputs
 def run_config(checkpoint: str | None, config_path: str | None, overrides, dataroot: str,
                version: str) -> ml_collections.ConfigDict:
-  """The checkpoint's resolved config (W/config.json), else the config file, + overrides."""
+  """The checkpoint's resolved config (W/config.json), else the config file, + overrides.
+
+  A checkpoint's cache_dir is kept only when it tracks the dataset it was trained on.
+  """
   if checkpoint:
     path = pathlib.Path(checkpoint) / 'config.json'
     if not path.exists():
       raise TrackError(f'--checkpoint {checkpoint}: no config.json (is it a cftrack train '
                        'workdir?)')
     cfg = ml_collections.ConfigDict(json.loads(path.read_text()))
+    same = lambda a, b: pathlib.Path(a).resolve() == pathlib.Path(b).resolve()
+    if cfg.get('cache_dir') and not (cfg.get('version') == version
+                                     and same(cfg.get('dataroot', ''), dataroot)):
+      # The training run's cache holds the dataset it was trained on: another dataset is
+      # converted into its own keyed default location (an override below still wins).
+      cfg.cache_dir = ''
   else:
     cfg = (config_util.load_config(config_path) if config_path
            else synthetic_small.get_config())  # the installed configs package
@@ -122,8 +131,7 @@ def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
   that exceeds cfg.data.max_objs (so that none is cut). nusc: a loaded NuScenes (optional).
   """
   if nusc is None:
-    from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-    nusc = NuScenes(cfg.version, str(cfg.dataroot), verbose=False)
+    nusc = nuscenes_reader.load_nuscenes(cfg.version, cfg.dataroot)
 
   def read(max_objs):
     opts = nuscenes_reader.ReaderOptions.from_config(cfg.data, occlusion_filter=False,
@@ -329,7 +337,6 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   if (checkpoint is None) == (detections is None):
     raise TrackError('give exactly one of --checkpoint W and --detections gt|FILE.json')
   out_dir = pathlib.Path(out_dir)
-  out_dir.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   seqs = load_split(cfg, split, source)
   if detections == 'gt':
@@ -344,10 +351,13 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
     detect_fn = gt_detections.detect
   else:  # a nuScenes detection results file
     variables, detect_fn = None, file_detections.replay
-    extras = file_extras(file_detections.load_results(detections), seqs, cfg, scenes_per_batch)
+    extras = file_extras(file_detections.check_tokens(
+        file_detections.load_results(detections), [t for s in seqs for t in s.sample_tokens],
+        detections), seqs, cfg, scenes_per_batch)
   results, timing = track_split(cfg, seqs, detect_fn, variables, scenes_per_batch,
                                 with_gt=detections == 'gt', extras=extras)
   t0 = time.perf_counter()
+  out_dir.mkdir(parents=True, exist_ok=True)   # only now: a run that fails leaves nothing
   write_results(results, seqs, out_dir)
   save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
   (out_dir / 'run.json').write_text(json.dumps(dict(
@@ -380,6 +390,8 @@ def run(args: argparse.Namespace) -> int:
     timing = track(cfg, args.out, args.checkpoint, args.detections, args.noise, args.split,
                    args.scenes_per_batch)
   except (TrackError, config_util.ConfigError, ckpt_lib.CheckpointError, ValueError) as e:
+    if getattr(args, 'debug', False):
+      raise
     print(f'cftrack track: error: {e}', file=sys.stderr)
     return 2
   print(json.dumps(timing, indent=1))

@@ -1,8 +1,16 @@
-"""`cftrack demo` end to end in CI-sized settings: data -> train -> track -> eval -> pictures."""
+"""`cftrack demo` end to end in CI-sized settings: data -> train -> track -> eval -> pictures.
+
+The demo's world has scenes of different lengths (its mini_val two of them), so its tiny
+checkpoint's network runs on padding frames (a zero image) and must report nothing there. Its
+checkpoint is then tracked, as a new user would, on another dataset with no extra flag.
+"""
 
 import json
 
+from cftrack_jax import cli
+from cftrack_jax.data import synth
 from eval import demo
+from eval import track as track_lib
 
 # A few steps only: an untrained network scores below the default thresholds, so the test
 # lowers them to export its (poor) detections; the devkit then evaluates a real submission.
@@ -11,7 +19,7 @@ CI_OVERRIDES = ('--config.batch_size=2', '--config.train.eval_every=0',
                 '--config.track.new_thresh=0.0', '--config.track.pre_thresh=0.0')
 
 
-def test_demo_end_to_end(synth_root, tmp_path):
+def test_demo_end_to_end(synth_root, tmp_path, monkeypatch):
   out = demo.demo(tmp_path / 'demo', minutes=5, dataroot=str(synth_root), total_steps=4,
                   overrides=CI_OVERRIDES)
   work = tmp_path / 'demo'
@@ -27,3 +35,24 @@ def test_demo_end_to_end(synth_root, tmp_path):
   assert out['paths']['video'].endswith('.gif')
   assert len(list((work / 'pictures' / 'frames').glob('*.png'))) > 0
   assert json.loads((work / 'demo.json').read_text())['paths']['workdir'] == str(work)
+  # Padding frames of the shorter scene: the network saw a zero image, nothing is recorded.
+  run = json.loads((work / 'results' / 'run.json').read_text())
+  lengths = [n['nbr_samples'] for n in json.loads(
+      (synth_root / 'v1.0-mini' / 'scene.json').read_text()) if n['name'] in run['scenes']]
+  [dets] = track_lib.load_detections(work / 'results' / 'detections.npz')
+  assert len(set(lengths)) == 2 and dets.valid.shape[2] == max(lengths)
+  assert all(not dets.valid[s, 0, n:].any() for s, n in enumerate(lengths))
+  assert dets.valid[:, 0, :min(lengths)].sum() > 0
+
+  # The checkpoint on another dataset: its cache goes to its own keyed folder, no flag needed.
+  other = synth.write_dataset(tmp_path / 'other', scenes=4, samples_per_scene=3, seed=1)
+  before = sorted(str(p) for p in (work / 'cache').rglob('*'))
+  monkeypatch.chdir(tmp_path)
+  argv = ['track', '--checkpoint', str(work / 'train'), '--dataroot', str(other), '--split',
+          'mini_val', '--out', str(tmp_path / 'other_results')]
+  assert cli.main(argv) == 0
+  assert len(list((tmp_path / 'runs' / 'cache').glob('v1.0-mini-*/meta.json'))) == 1
+  tokens = {r['token'] for r in json.loads((other / 'v1.0-mini' / 'sample.json').read_text())}
+  results = json.loads((tmp_path / 'other_results' / 'tracking_results.json').read_text())
+  assert set(results['results']) < tokens and len(results['results']) == 6   # scenes of 4 and 2
+  assert sorted(str(p) for p in (work / 'cache').rglob('*')) == before   # the demo's, untouched

@@ -255,13 +255,16 @@ def test_load_sequences_from_cache_and_dataroot(cfg, cache, real_root):
 def test_synthetic_world_through_the_same_pipeline(synth_root, synth_nusc, cfg, tmp_path):
   stats = convert.convert(str(synth_root), 'v1.0-mini', tmp_path, ('CAM_FRONT',), cfg.data,
                           progress=False, nusc=synth_nusc)
-  assert stats['samples_written'] == 24 and stats['sequences'] == 4
+  lengths = sorted((sc['name'], sc['nbr_samples']) for sc in synth_nusc.scene)
+  assert stats['samples_written'] == sum(n for _, n in lengths) and stats['sequences'] == 4
   b = next(pipeline.make_train_iterator(cfg, tmp_path, split='all', shard_index=0,
                                         shard_count=1))
   assert b.frame.image.shape == (4, 128, 224, 3) and b.boxes.mask.any()
   assert b.frame.radar_mask.any() and (b.frame.pc_dep[..., 0] > 0).any()
   seqs = pipeline.load_sequences(tmp_path, 'v1.0-mini', 'all', ('CAM_FRONT',), cfg)
-  assert [s.num_frames for s in seqs] == [6] * 4
+  assert sorted((s.scene_name, s.num_frames) for s in seqs) == lengths
+  assert {s.frames.valid.shape[0] for s in seqs} == {max(n for _, n in lengths)}  # padded to T
+  assert all(not s.frames.valid[s.num_frames:].any() for s in seqs)
 
 
 def _color_aug_steps(rng, image):

@@ -261,7 +261,8 @@ def test_synthetic_world_through_the_same_reader(synth_nusc):
   get_sample_data gives them, and its radar returns sit on the annotated objects."""
   reader = R.Reader(synth_nusc, OPTS)
   seqs = reader.sequences((CAM,))
-  assert len(seqs) == 4 and all(len(s.sample_tokens) == 6 for s in seqs)
+  assert [len(s.sample_tokens) for s in seqs] == [sc['nbr_samples'] for sc in synth_nusc.scene]
+  assert len(seqs) == 4 and len({len(s.sample_tokens) for s in seqs}) > 1   # unequal lengths
   ours_in = ours_n = devkit_in = 0
   for seq in seqs[:2]:
     for r in reader.read_sequence(seq):

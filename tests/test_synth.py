@@ -47,8 +47,8 @@ def _sample_index(nusc, sample) -> int:
 
 @pytest.fixture(scope='module')
 def worlds():
-  return [synth_world.build_world(i, SYNTH_KW['samples_per_scene'], SYNTH_KW['seed'])
-          for i in range(SYNTH_KW['scenes'])]
+  lengths = synth.scene_lengths(SYNTH_KW['scenes'], SYNTH_KW['samples_per_scene'])
+  return [synth_world.build_world(i, n, SYNTH_KW['seed']) for i, n in enumerate(lengths)]
 
 
 @pytest.fixture(scope='module')
@@ -70,7 +70,11 @@ def test_tables_and_files_load(synth_root, synth_nusc):
     assert t == 'visibility' or all(re.fullmatch('[0-9a-f]{32}', h) for h in tokens), t
   assert all(sd['ego_pose_token'] == sd['token'] for sd in nusc.sample_data)  # as in nuScenes
   assert len(nusc.scene) == SYNTH_KW['scenes']
-  assert len(nusc.sample) == SYNTH_KW['scenes'] * SYNTH_KW['samples_per_scene']
+  lengths = [s['nbr_samples'] for s in nusc.scene]
+  assert lengths == synth.scene_lengths(SYNTH_KW['scenes'], SYNTH_KW['samples_per_scene'])
+  assert len(set(lengths)) > 1 and len(nusc.sample) == sum(lengths)   # as nuScenes: unequal
+  val = [s['nbr_samples'] for s in nusc.scene if s['name'] in synth.MINI_VAL]
+  assert len(val) == 2 and val[0] != val[1]   # a two-scene split of unequal lengths
   names = {category_to_detection_name(a['category_name']) for a in nusc.sample_annotation}
   assert names == {'car', 'truck', 'bus', 'trailer', 'construction_vehicle', 'pedestrian',
                    'motorcycle', 'bicycle', 'traffic_cone', 'barrier'}
@@ -157,7 +161,7 @@ def test_splits_select_train_and_val(synth_nusc):
     got = synth.scene_names(n)
     assert len(set(got)) == n
     assert {g in splits['mini_val'] for g in got} == {True, False}
-    assert sum(g in splits['mini_val'] for g in got) == max(1, min(2, round(0.2 * n)))
+    assert sum(g in splits['mini_val'] for g in got) == (1 if n < 4 else 2)   # 2: as nuScenes
   with pytest.raises(ValueError, match='--scenes'):
     synth.scene_names(1)
 

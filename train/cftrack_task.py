@@ -104,6 +104,6 @@ def make_task(config) -> trainer.Task:
                       steps_per_epoch=steps_per_epoch)
 
 
-def main(argv) -> int:
-  """`cftrack train` (argv after the subcommand)."""
-  return trainer.main(argv, make_task)
+def main(argv, debug: bool = False) -> int:
+  """`cftrack train` (argv after the subcommand); debug: raise errors instead of printing."""
+  return trainer.main(argv, make_task, debug)

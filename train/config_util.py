@@ -138,6 +138,32 @@ def apply_overrides(cfg: ml_collections.ConfigDict,
   return cfg
 
 
+# Run-length keys of a training config: key -> (smallest value allowed, what the value means).
+_RUN_KEYS = {'batch_size': (1, 'the global batch, in examples'),
+             'total_steps': (0, 'train steps; 0 = train.epochs * steps per epoch')}
+
+
+def check_run_config(cfg: ml_collections.ConfigDict) -> None:
+  """Raises ConfigError, quoting the key and the value, unless batch_size is an integer >= 1
+  and total_steps an integer >= 0."""
+  for key, (least, meaning) in _RUN_KEYS.items():
+    value = cfg.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+      raise ConfigError(f'config key {key} = {value!r}: must be an integer >= {least} '
+                        f'({meaning})')
+
+
+def check_workdir(workdir: str | os.PathLike) -> None:
+  """Raises ConfigError naming the path unless `workdir` is a folder or can be made one (no
+  file stands at it or at one of its parents)."""
+  path = pathlib.Path(workdir)
+  while not path.exists() and path != path.parent:
+    path = path.parent
+  if path.exists() and not path.is_dir():
+    where = '' if path == pathlib.Path(workdir) else f' ({path} is)'
+    raise ConfigError(f'--workdir {str(workdir)!r}: a file, not a folder{where}')
+
+
 @dataclasses.dataclass
 class TrainArgs:
   """The parsed `cftrack train` command line."""
@@ -183,6 +209,8 @@ def parse_train_argv(argv: Sequence[str]) -> TrainArgs:
     if required not in opts:
       raise ConfigError(f'{required} is required')
   cfg = apply_overrides(load_config(opts['--config']), overrides)
+  check_run_config(cfg)
+  check_workdir(opts['--workdir'])
 
   def _int(name):
     if name not in opts:

@@ -339,6 +339,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
           task: Task) -> TrainState:
   """Trains `task` under `config` in `workdir` (resuming it if it holds a checkpoint)."""
   workdir = pathlib.Path(workdir)
+  config_util.check_run_config(config)
+  config_util.check_workdir(workdir)
   tcfg = config.train
   if tcfg.nan_policy not in ('stop', 'skip'):
     raise TrainError(f"train.nan_policy={tcfg.nan_policy!r}: expected 'stop' or 'skip'")
@@ -435,13 +437,20 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
   return state
 
 
-def main(argv: Sequence[str], make_task: Callable[[ml_collections.ConfigDict], Task]) -> int:
-  """`cftrack train` (argv without the program and subcommand): parse, start hosts, train."""
+def main(argv: Sequence[str], make_task: Callable[[ml_collections.ConfigDict], Task],
+         debug: bool = False) -> int:
+  """`cftrack train` (argv without the program and subcommand): parse, start hosts, train.
+
+  Returns 0, 2 after printing a bad command line or config, 1 after printing why the run
+  stopped; debug: raise those errors instead (their traceback).
+  """
   try:
     args = config_util.parse_train_argv(argv)
     sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     train(args.config, args.workdir, make_task(args.config))
   except (config_util.ConfigError, TrainError, ckpt_lib.CheckpointError) as e:
+    if debug:
+      raise
     print(f'cftrack train: error: {e}', file=sys.stderr)
     return 2 if isinstance(e, config_util.ConfigError) else 1
   return 0

@@ -19,7 +19,7 @@ and converted afresh by `convert`.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import importlib
 import json
 import os
 import pathlib
@@ -36,16 +36,18 @@ CACHE_FORMAT = 2   # bump when the files' content changes: older caches are rebu
 META = 'meta.json'
 INDEX = 'index.json'
 STALE_TMP_S = 600   # temporary files older than this are left-overs of a killed run
+DEFAULT_CONFIG = 'configs.synthetic_small'   # a module of the installed configs package
 
 
-def load_config(path: str):
-  """`get_config()` of a config file (configs/X.py), without ml_collections' flag machinery."""
-  spec = importlib.util.spec_from_file_location(pathlib.Path(path).stem, path)
-  if spec is None or not os.path.isfile(path):
-    raise FileNotFoundError(f'config file not found: {path}')
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+def load_config(path: str | os.PathLike | None = None):
+  """`get_config()` of a config file (configs/X.py), or of DEFAULT_CONFIG when path is None.
+
+  Raises config_util.ConfigError naming a file that does not exist or defines no get_config().
+  """
+  if path is None:
+    return importlib.import_module(DEFAULT_CONFIG).get_config()
+  from train import config_util  # pylint: disable=g-import-not-at-top
+  return config_util.load_config(path)
 
 
 # ----------------------------------------------------------------------------- images
@@ -173,19 +175,29 @@ def _remove_cache_files(out: pathlib.Path) -> int:
   return len(files)
 
 
-def _check_meta(out: pathlib.Path, version: str, opts: nuscenes_reader.ReaderOptions) -> int:
-  """Writes meta.json, or checks the existing one. The files of a cache of another format are
-  deleted (nothing in them can be reused); returns their number."""
-  meta = dict(format=CACHE_FORMAT, version=version, reader=dataclasses.asdict(opts))
+def _check_meta(out: pathlib.Path, dataroot, version: str,
+                opts: nuscenes_reader.ReaderOptions) -> int:
+  """Writes meta.json, or checks the existing one: a cache holds one dataset (resolved dataroot
+  and version) read with one set of reader options, and is never added to with another. The
+  files of a cache of another format are deleted (nothing in them can be reused); returns their
+  number. A meta.json of before the dataroot was recorded gets it added."""
+  meta = dict(format=CACHE_FORMAT, dataroot=str(pathlib.Path(dataroot).resolve()),
+              version=version, reader=dataclasses.asdict(opts))
   path = out / META
   removed = 0
   if path.exists() and json.loads(path.read_text()).get('format') != CACHE_FORMAT:
     removed = _remove_cache_files(out)
   if path.exists():
     old = json.loads(path.read_text())
-    if old != meta:
-      raise DataError(str(path), 'reader', f'cache written with {old}, asked for {meta}: '
-                      'convert into another folder')
+    recorded = 'dataroot' in old
+    old.setdefault('dataroot', meta['dataroot'])
+    for key in ('dataroot', 'version', 'reader'):
+      if old.get(key) != meta[key]:
+        raise DataError(str(path), key, f'cache written with {old.get(key)}, asked for '
+                        f'{meta[key]}: convert into another folder (or leave cache_dir empty: '
+                        'the default location is keyed by the dataset and reader settings)')
+    if not recorded:
+      write_json_atomic(path, old)
   else:
     write_json_atomic(path, meta)
   return removed
@@ -205,55 +217,53 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
     another CACHE_FORMAT is rebuilt), seconds, samples_per_s and the summed
     reader counts (nan_radar, truncated_radar, occluded, truncated_boxes, missing_radars).
   """
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   if nusc is None:
-    if not (pathlib.Path(dataroot) / version).is_dir():
-      raise DataError(str(pathlib.Path(dataroot) / version), 'version', 'no such table folder')
-    nusc = NuScenes(version, str(dataroot), verbose=False)
+    nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   t0 = time.perf_counter()   # the devkit's table loading is not counted
   opts = nuscenes_reader.ReaderOptions.from_config(data_cfg)
   reader = nuscenes_reader.Reader(nusc, opts)
   out = pathlib.Path(out)
   out.mkdir(parents=True, exist_ok=True)
-  removed = _check_meta(out, version, opts)
+  removed = _check_meta(out, dataroot, version, opts)
   seqs = reader.sequences(cameras, scene_names)
   stats = dict(samples_written=0, samples_skipped=0, sequences=len(seqs),
                old_format_files_removed=removed)
-  bar = tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample', disable=not progress,
-             desc='convert')
-  for seq in seqs:
-    folder = out / seq.scene_name / seq.camera
-    folder.mkdir(parents=True, exist_ok=True)
-    for stale in folder.glob('*.tmp*'):   # a killed run's sample in flight (not a live writer's)
-      if time.time() - stale.stat().st_mtime > STALE_TMP_S:
-        stale.unlink(missing_ok=True)
-    frames = []
-    for i, token in enumerate(seq.sample_tokens):
-      path = folder / sample_file(seq, i)
-      if path.exists():
-        stats['samples_skipped'] += 1
-        timestamp = load_record(path)['timestamp']
-      else:
-        rec = reader.read(token, seq.camera, seq.scene_name, i)
-        image = read_image_bytes(rec.image_path, rec.image_size)
-        save_atomic(path, record_arrays(rec, image))
-        stats['samples_written'] += 1
-        for k, v in rec.stats.items():
-          stats[k] = stats.get(k, 0) + v
-        timestamp = rec.timestamp
-      frames.append(dict(file=path.name, sample_token=token, timestamp=timestamp))
-      bar.update(1)
-    write_json_atomic(folder / INDEX, dict(scene_name=seq.scene_name, camera=seq.camera,
-                                           frames=frames))
-  bar.close()
+  # Closed (also on an error) before anything else is printed.
+  with tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample',
+            disable=not progress, desc='convert') as bar:
+    for seq in seqs:
+      folder = out / seq.scene_name / seq.camera
+      folder.mkdir(parents=True, exist_ok=True)
+      for stale in folder.glob('*.tmp*'):   # a killed run's sample in flight, not a live one's
+        if time.time() - stale.stat().st_mtime > STALE_TMP_S:
+          stale.unlink(missing_ok=True)
+      frames = []
+      for i, token in enumerate(seq.sample_tokens):
+        path = folder / sample_file(seq, i)
+        if path.exists():
+          stats['samples_skipped'] += 1
+          timestamp = load_record(path)['timestamp']
+        else:
+          rec = reader.read(token, seq.camera, seq.scene_name, i)
+          image = read_image_bytes(rec.image_path, rec.image_size)
+          save_atomic(path, record_arrays(rec, image))
+          stats['samples_written'] += 1
+          for k, v in rec.stats.items():
+            stats[k] = stats.get(k, 0) + v
+          timestamp = rec.timestamp
+        frames.append(dict(file=path.name, sample_token=token, timestamp=timestamp))
+        bar.update(1)
+      write_json_atomic(folder / INDEX, dict(scene_name=seq.scene_name, camera=seq.camera,
+                                             frames=frames))
   stats['seconds'] = time.perf_counter() - t0
   stats['samples_per_s'] = stats['samples_written'] / max(stats['seconds'], 1e-9)
   return stats
 
 
 def run(args) -> int:
-  """`cftrack convert`: args.dataroot, args.version, args.out, args.cameras, args.config."""
+  """`cftrack convert`: args.dataroot, args.version, args.out, args.cameras, args.config (None:
+  DEFAULT_CONFIG). A DataError or ConfigError goes up to cli.main, which prints it."""
   cfg = load_config(args.config)
   stats = convert(args.dataroot, args.version, args.out, tuple(args.cameras), cfg.data)
   print(json.dumps(stats, indent=1))

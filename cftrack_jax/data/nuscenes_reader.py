@@ -17,13 +17,16 @@ a `SampleRecord` of NumPy arrays:
   training targets; `Reader.read_boxes` gives the boxes alone, e.g. unfiltered for evaluation).
 
 Everything goes through the devkit's API (get_sample_data, box_velocity, RadarPointCloud,
-view_points, transform_matrix); the only file parsing here is a header check that turns a truncated
-or empty PCD into a clear `DataError` or an empty cloud instead of a devkit assertion.
+view_points, transform_matrix); the only file parsing here is a header check that turns a truncated,
+empty or mis-described PCD into a clear `DataError` or an empty cloud instead of a devkit assertion
+or wrongly decoded points. `load_nuscenes` loads the devkit's tables, naming the table file that
+is missing or not valid JSON.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import Iterator, Sequence
 
@@ -49,6 +52,15 @@ RADARS_FOR_CAMERA = {
 # vy_comp is_quality_valid ambig_state x_rms y_rms invalid_state pdh0 vx_rms vy_rms).
 _PCD_RCS, _PCD_VX_COMP, _PCD_VY_COMP = 5, 8, 9
 _PCD_USED = (0, 1, 2, _PCD_RCS, _PCD_VX_COMP, _PCD_VY_COMP)
+# The header of a nuScenes radar scan, line by line (the devkit parses it by position), and each
+# field's (TYPE, SIZE in bytes); every COUNT is 1.
+PCD_HEADER_KEYS = ('#', 'VERSION', 'FIELDS', 'SIZE', 'TYPE', 'COUNT', 'WIDTH', 'HEIGHT',
+                   'VIEWPOINT', 'POINTS', 'DATA')
+PCD_FIELDS = {
+    'x': ('F', 4), 'y': ('F', 4), 'z': ('F', 4), 'dyn_prop': ('I', 1), 'id': ('I', 2),
+    'rcs': ('F', 4), 'vx': ('F', 4), 'vy': ('F', 4), 'vx_comp': ('F', 4), 'vy_comp': ('F', 4),
+    'is_quality_valid': ('I', 1), 'ambig_state': ('I', 1), 'x_rms': ('I', 1), 'y_rms': ('I', 1),
+    'invalid_state': ('I', 1), 'pdh0': ('I', 1), 'vx_rms': ('I', 1), 'vy_rms': ('I', 1)}
 
 
 class DataError(ValueError):
@@ -57,6 +69,47 @@ class DataError(ValueError):
   def __init__(self, path: str, field: str, problem: str):
     super().__init__(f'{path}: {field}: {problem}')
     self.path, self.field, self.problem = path, field, problem
+
+
+# The tables NuScenes(version, dataroot) loads, in its order.
+NUSCENES_TABLES = ('category', 'attribute', 'visibility', 'instance', 'sensor',
+                   'calibrated_sensor', 'ego_pose', 'log', 'scene', 'sample', 'sample_data',
+                   'sample_annotation', 'map')
+
+
+def load_nuscenes(version: str, dataroot: str | os.PathLike, verbose: bool = False):
+  """`nuscenes.nuscenes.NuScenes(version, dataroot)`, with a DataError naming the table file
+  instead of the devkit's assertion or traceback when the table folder or a table is missing or
+  a table is not valid JSON."""
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  tables = os.path.join(str(dataroot), version)
+  if not os.path.isdir(tables):
+    raise DataError(tables, 'version', 'no such table folder (check --dataroot and --version)')
+  for name in NUSCENES_TABLES:
+    path = os.path.join(tables, f'{name}.json')
+    if not os.path.isfile(path):
+      raise DataError(path, 'file', 'missing nuScenes table')
+  try:
+    return NuScenes(version, str(dataroot), verbose=verbose)
+  except json.JSONDecodeError:
+    _raise_invalid_table(tables)
+    raise  # every table parses on its own: the error is not a table's
+
+
+def _raise_invalid_table(tables: str) -> None:
+  """Raises DataError for the first table file in `tables` that is not valid JSON, if any."""
+  names = list(NUSCENES_TABLES) + sorted(
+      f[:-len('.json')] for f in os.listdir(tables)
+      if f.endswith('.json') and f[:-len('.json')] not in NUSCENES_TABLES)
+  for name in names:
+    path = os.path.join(tables, f'{name}.json')
+    if not os.path.isfile(path):
+      continue
+    try:
+      with open(path) as f:
+        json.load(f)
+    except json.JSONDecodeError as e:
+      raise DataError(path, 'json', f'not valid JSON ({e}): a truncated or corrupt table') from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,34 +165,69 @@ def _pose_matrix(record: dict, inverse: bool = False) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- radar
 def _check_pcd(path: str) -> int:
-  """Validates a binary PCD's header and size; returns its number of points (0 = empty)."""
+  """Validates a binary PCD's header and size; returns its number of points (0 = empty).
+
+  The header must describe a nuScenes radar scan: the lines PCD_HEADER_KEYS in order, the 18
+  PCD_FIELDS in order with their TYPE and SIZE, COUNT 1, HEIGHT 1, POINTS = WIDTH, DATA binary.
+  (The devkit decodes whatever SIZE says: a wrong one shifts every later field and point.)
+  """
   if not os.path.isfile(path):
     raise DataError(path, 'file', 'missing radar point cloud')
-  header = {}
+  lines = []
   with open(path, 'rb') as f:
-    for _ in range(11):
+    for _ in range(len(PCD_HEADER_KEYS)):
       line = f.readline()
       if not line:
         raise DataError(path, 'header', 'file ends inside the PCD header')
-      key, _, value = line.decode('utf-8', 'replace').strip().partition(' ')
-      header[key] = value
-      if key == 'DATA':
+      lines.append(line.decode('utf-8', 'replace').strip())
+      if lines[-1].startswith('DATA'):
         break
     payload = len(f.read())
-  for key in ('SIZE', 'WIDTH', 'DATA'):
-    if key not in header:
-      raise DataError(path, key, 'missing from the PCD header')
-  if header['DATA'] != 'binary':
-    raise DataError(path, 'DATA', f'{header["DATA"]!r}, only binary PCD is supported')
+  header = {}
+  for number, (want, line) in enumerate(zip(PCD_HEADER_KEYS, lines), 1):
+    key, _, value = line.partition(' ')
+    if want == '#' and key.startswith('#'):
+      continue
+    if key != want:
+      raise DataError(path, want, f'missing from the PCD header (line {number} is '
+                      f'{line[:40]!r}; a nuScenes radar PCD has the lines '
+                      f'{" ".join(PCD_HEADER_KEYS)} in this order)')
+    header[key] = value.split()
+  _check_pcd_fields(path, header)
+  if header['DATA'] != ['binary']:
+    raise DataError(path, 'DATA', f'{" ".join(header["DATA"])!r}, only binary PCD is supported')
   try:
-    width = int(header['WIDTH'])
-    point_bytes = sum(int(s) for s in header['SIZE'].split())
-  except ValueError as e:
-    raise DataError(path, 'WIDTH/SIZE', f'unreadable ({e})') from None
+    width, height, points = (int(header[k][0]) for k in ('WIDTH', 'HEIGHT', 'POINTS'))
+  except (ValueError, IndexError):
+    raise DataError(path, 'WIDTH/HEIGHT/POINTS',
+                    f'not integers: {header["WIDTH"]} {header["HEIGHT"]} {header["POINTS"]}'
+                    ) from None
+  if height != 1 or width < 0 or points != width:
+    raise DataError(path, 'WIDTH/HEIGHT/POINTS', f'WIDTH {width}, HEIGHT {height}, POINTS '
+                    f'{points}: a radar scan is one row (HEIGHT 1, POINTS = WIDTH >= 0)')
+  point_bytes = sum(size for _, size in PCD_FIELDS.values())
   if width * point_bytes > payload:
     raise DataError(path, 'data', f'truncated: {payload} bytes for {width} points of '
                     f'{point_bytes} bytes')
   return width
+
+
+def _check_pcd_fields(path: str, header: dict) -> None:
+  """DataError unless FIELDS, TYPE, SIZE and COUNT are the 18 fields of PCD_FIELDS."""
+  names = header['FIELDS']
+  if names != list(PCD_FIELDS):
+    raise DataError(path, 'FIELDS', f'{" ".join(names)!r}: not the {len(PCD_FIELDS)} fields of '
+                    f'a nuScenes radar scan ({" ".join(PCD_FIELDS)})')
+  for key in ('TYPE', 'SIZE', 'COUNT'):
+    if len(header[key]) != len(names):
+      raise DataError(path, key, f'{len(header[key])} entries for {len(names)} FIELDS')
+  for name, kind, size, count in zip(names, header['TYPE'], header['SIZE'], header['COUNT']):
+    want_kind, want_size = PCD_FIELDS[name]
+    if (kind, size, count) != (want_kind, str(want_size), '1'):
+      bad = next(k for k, v, w in (('TYPE', kind, want_kind), ('SIZE', size, str(want_size)),
+                                   ('COUNT', count, '1')) if v != w)
+      raise DataError(path, f'{bad} of {name}', f'TYPE {kind} SIZE {size} COUNT {count}; a '
+                      f'nuScenes radar scan has TYPE {want_kind} SIZE {want_size} COUNT 1')
 
 
 def load_radar_sweep(path: str) -> np.ndarray:
@@ -221,6 +309,19 @@ def _bbox_of_corners(corners: np.ndarray, calib: np.ndarray, size: tuple[int, in
   return np.array([x1, y1, x2, y2])
 
 
+def check_annotation(nusc, ann: dict) -> None:
+  """DataError naming the table and the annotation's token unless its `size` (w, l, h in m) is
+  three finite numbers > 0 (a negative extent would enter the cache as a negative `dim`)."""
+  size = ann.get('size')
+  ok = (isinstance(size, (list, tuple)) and len(size) == 3
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in size)
+        and bool(np.all(np.isfinite(size))) and min(size) > 0)
+  if not ok:
+    raise DataError(os.path.join(nusc.dataroot, nusc.version, 'sample_annotation.json'),
+                    f'sample_annotation[{ann["token"]!r}].size',
+                    f'{size!r}: must be 3 finite numbers > 0 (w, l, h in m)')
+
+
 def occluded(bbox: np.ndarray, depth: np.ndarray, dim: np.ndarray) -> np.ndarray:
   """CenterFusion's occlusion filter (§1.1): [O] True if box i is strictly inside a box j and
   depth_i - min(dim_i)/2 > depth_j + max(dim_j)/2. bbox [O,4], depth [O], dim [O,3]."""
@@ -260,6 +361,8 @@ def boxes_in_camera(nusc, sample: dict, camera: str, calib: np.ndarray, size: tu
                     ) -> tuple[types.Boxes, dict]:
   """Ground-truth boxes of the 10 detection classes in the camera frame (§1.1)."""
   _, boxes, _ = nusc.get_sample_data(sample['data'][camera], box_vis_level=BoxVisibility.ANY)
+  for box in boxes:
+    check_annotation(nusc, nusc.get('sample_annotation', box.token))
   rows = []
   for box in boxes:
     ann = nusc.get('sample_annotation', box.token)

@@ -301,8 +301,7 @@ def _stack_padded(items: list[dict], t_max: int) -> dict:
 
 
 def _records_from_dataroot(dataroot, version, split, cameras, data_cfg) -> list[list[dict]]:
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-  nusc = NuScenes(version, str(dataroot), verbose=False)
+  nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   reader = nuscenes_reader.Reader(nusc, nuscenes_reader.ReaderOptions.from_config(data_cfg))
   scenes = split_scenes(split)
   out = []

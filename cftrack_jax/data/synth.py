@@ -134,7 +134,8 @@ def camera_calibration(channel: str) -> dict:
 
 
 def scene_names(n: int) -> list[str]:
-  """Names for n >= 2 scenes: about 20% (at least 1) from mini_val, the rest from mini_train.
+  """Names for n >= 2 scenes: from mini_val one scene for n < 4 and both for n >= 4 (about 20%
+  of 10), the rest from mini_train.
 
   Beyond 10 scenes the names continue at scene-2000, which no devkit split selects (nuScenes
   scene numbers end at 1110), so those scenes are only reachable by name.
@@ -142,10 +143,25 @@ def scene_names(n: int) -> list[str]:
   if n < 2:
     raise ValueError(f'--scenes: need at least 2 scenes so that mini_train and mini_val are '
                      f'both non-empty, got {n}')
-  n_val = min(max(1, round(0.2 * n)), len(MINI_VAL))
+  n_val = 1 if n < 4 else len(MINI_VAL)
   n_train = min(n - n_val, len(MINI_TRAIN))
   names = list(MINI_TRAIN[:n_train]) + list(MINI_VAL[:n_val])
   return names + [f'scene-{k:04d}' for k in range(2000, 2000 + n - len(names))]
+
+
+def scene_lengths(n: int, samples_per_scene: int, spread: int = 1) -> list[int]:
+  """Key frames of each of n scenes: samples_per_scene + (i mod (2 spread + 1)) - spread.
+
+  Real nuScenes scenes differ by a few key frames (39 to 41 in trainval); with spread 1 scene i
+  has samples_per_scene - 1, + 0, + 1, - 1, ... key frames, so that any two consecutive scenes
+  (the two mini_val scenes among them) differ in length. spread 0: all equal.
+  """
+  if spread < 0:
+    raise ValueError(f'--length-spread: must be >= 0, got {spread}')
+  if samples_per_scene - spread < 2:
+    raise ValueError(f'--samples-per-scene: need at least 2 key frames per scene, got '
+                     f'{samples_per_scene} - {spread} (--length-spread)')
+  return [samples_per_scene + i % (2 * spread + 1) - spread for i in range(n)]
 
 
 class Tokens:
@@ -203,17 +219,18 @@ def _map_mask(world: sw.World, res: float = 1.0) -> np.ndarray:
 
 
 def write_dataset(out, scenes: int = 10, samples_per_scene: int = 20, cameras=('CAM_FRONT',),
-                  seed: int = 0) -> pathlib.Path:
+                  seed: int = 0, length_spread: int = 1) -> pathlib.Path:
   """Writes the synthetic world as a nuScenes dataset under `out` and returns its path.
 
   Args:
     out: dataset root; gets v1.0-mini/*.json, samples/, sweeps/, maps/.
     scenes: number of scenes (>= 2; named from the devkit's mini_train / mini_val).
-    samples_per_scene: key frames per scene, 2 Hz (>= 2).
+    samples_per_scene: key frames per scene, 2 Hz, before the spread (see scene_lengths).
     cameras: camera channels to render (CAM_FRONT, CAM_FRONT_LEFT, ..., CAM_BACK).
     seed: everything (world, images, radar, tokens) is a deterministic function of it.
+    length_spread: scenes differ in length by up to this many key frames (0: all equal).
   """
-  return _Writer(out, cameras, seed).write(scenes, samples_per_scene)
+  return _Writer(out, cameras, seed).write(scenes, samples_per_scene, length_spread)
 
 
 class _Writer:
@@ -256,17 +273,15 @@ class _Writer:
                             np.array(self.calib[ch]['translation'])) for ch in RADARS]
     self.stats = dict(samples=0, annotations=0, radar_points=0, radar_kept=0, sweeps=0)
 
-  def write(self, scenes: int, samples_per_scene: int) -> pathlib.Path:
-    if samples_per_scene < 2:
-      raise ValueError(f'--samples-per-scene: need at least 2 key frames per scene, '
-                       f'got {samples_per_scene}')
+  def write(self, scenes: int, samples_per_scene: int, length_spread: int = 1) -> pathlib.Path:
+    lengths = scene_lengths(scenes, samples_per_scene, length_spread)
     self.names = scene_names(scenes)
     folders = ([VERSION, 'maps'] + [f'samples/{c}' for c in self.cameras + ('LIDAR_TOP',) + RADARS]
                + [f'sweeps/{c}' for c in RADARS])
     for d in folders:
       (self.out / d).mkdir(parents=True, exist_ok=True)
     for i, name in enumerate(self.names):
-      self._scene(i, name, samples_per_scene)
+      self._scene(i, name, lengths[i])
     for table, rows in self.tables.items():
       (self.out / VERSION / f'{table}.json').write_text(json.dumps(rows, indent=0))
     return self.out
@@ -405,7 +420,7 @@ def run(args) -> int:
   start = time.time()
   try:
     writer = _Writer(args.out, tuple(args.cameras), args.seed)
-    out = writer.write(args.scenes, args.samples_per_scene)
+    out = writer.write(args.scenes, args.samples_per_scene, args.length_spread)
   except ValueError as e:
     print(f'cftrack synth: {e}')
     return 2

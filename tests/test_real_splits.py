@@ -1,0 +1,153 @@
+"""Splits shaped like real nuScenes: scenes of different lengths, scene batches padded.
+
+The shared synthetic world writes scenes of unequal length (synth.scene_lengths), and its
+mini_val holds two of them, as every official split does. Every sequence of a split is padded
+to the longest; a padding frame must report nothing, whatever produced its detections: here
+perturbed ground truth with false positives (`fp` > 0, which fire on any frame), tracked,
+exported and scored by the devkit. The network's case (an untrained network detects on a zero
+image) runs end to end in tests/test_demo.py, which also tracks its checkpoint on a second
+dataset without flags. Also here: a last scene batch padded with invalid scenes gives the same
+results as one batch, and the cache location is keyed by the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+
+import ml_collections
+import pytest
+
+from configs import synthetic_small
+from cftrack_jax import gt_detections
+from cftrack_jax.data import cache
+from cftrack_jax.data import convert
+from cftrack_jax.data import nuscenes_reader
+from eval import evaluate
+from eval import track as track_lib
+
+SPLIT = 'mini_val'
+NOISE = 'center_px=12,depth_m=1.5,velocity_mps=1.0,drop=0.15,fp=3,seed=7'
+
+
+def _config(root, cache_dir):
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version, cfg.cache_dir = str(root), 'v1.0-mini', str(cache_dir)
+  cfg.track.max_age = 2
+  return cfg
+
+
+@pytest.fixture(scope='module')
+def gt_cache(synth_root, tmp_path_factory):
+  return tmp_path_factory.mktemp('splits_cache')
+
+
+@pytest.fixture(scope='module')
+def noisy_run(synth_root, synth_nusc, gt_cache, tmp_path_factory):
+  """`cftrack track --detections gt --noise ...fp=3` on mini_val, then `cftrack eval`."""
+  out = tmp_path_factory.mktemp('noisy')
+  cfg = _config(synth_root, gt_cache)
+  track_lib.track(cfg, out, detections='gt', noise=NOISE, split=SPLIT, nusc=synth_nusc)
+  metrics = evaluate.evaluate(out, synth_root, 'v1.0-mini', SPLIT, nusc=synth_nusc, render=False)
+  seqs = track_lib.load_split(cfg, SPLIT)
+  return out, metrics, seqs
+
+
+def test_split_has_scenes_of_unequal_length(noisy_run):
+  _, _, seqs = noisy_run
+  assert len(seqs) == 2 and seqs[0].num_frames != seqs[1].num_frames
+  assert {s.frames.valid.shape[0] for s in seqs} == {max(s.num_frames for s in seqs)}
+
+
+def test_padding_frames_detect_nothing(noisy_run):
+  out, _, seqs = noisy_run
+  [dets] = track_lib.load_detections(out / 'detections.npz')        # one batch: [S,C,T,K]
+  groups = track_lib.group_scenes(seqs, ('CAM_FRONT',))
+  for s, [seq] in enumerate(groups):
+    n = seq.num_frames
+    assert not dets.valid[s, 0, n:].any(), seq.scene_name
+    # False boxes (scored below 0.9, gt_detections) do fire on the real frames.
+    assert (dets.valid[s, 0, :n] & (dets.score[s, 0, :n] < 0.9)).sum() >= n
+  assert dets.valid.shape[2] > min(seq.num_frames for [seq] in groups)   # some frame is padding
+
+
+def test_noisy_split_exports_and_scores(noisy_run, synth_nusc):
+  out, metrics, seqs = noisy_run
+  tokens = {t for s in seqs for t in s.sample_tokens}
+  for kind in ('tracking', 'detection'):
+    results = json.loads((out / f'{kind}_results.json').read_text())['results']
+    assert set(results) == tokens
+    assert sum(map(len, results.values())) > 0
+  trk = metrics['tracking']
+  # Noisy ground truth tracks well, but not perfectly (false boxes, misses).
+  assert 0.3 < trk['amota'] < 1.0 and trk['recall'] > 0.5
+  assert 0.3 < metrics['detection']['nds'] < 1.0
+
+
+def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache, tmp_path):
+  """split 'all' (4 scenes of 3 lengths) in batches of 3: the second holds 1 scene and 2 invalid
+  copies. Same results as one batch of 4: the noise of every (scene, camera, frame) is keyed by
+  its place in the split, not in the batch."""
+  cfg = _config(synth_root, gt_cache)
+  seqs = track_lib.annotated_boxes(cfg, track_lib.load_split(cfg, 'all'), synth_nusc)
+  assert len({s.num_frames for s in seqs}) == 3
+  noise = gt_detections.Noise.parse(NOISE)
+  texts = []
+  for spb in (3, 4):
+    results, _ = track_lib.track_split(cfg, seqs, gt_detections.detect, noise, spb,
+                                       with_gt=True)
+    assert len(results) == (2 if spb == 3 else 1)
+    if spb == 3:
+      _, out, dets = results[1]
+      assert not out.valid[1:].any() and not dets.valid[1:].any()   # the invalid copies
+    track_lib.write_results(results, seqs, tmp_path / str(spb))
+    texts.append({k: (tmp_path / str(spb) / f'{k}_results.json').read_text()
+                  for k in ('tracking', 'detection')})
+  assert texts[0] == texts[1]
+
+
+# ----------------------------------------------------------------------------- the cache
+def test_default_cache_location_is_keyed_by_the_dataset(tmp_path):
+  cfg = synthetic_small.get_config()
+  cfg.cache_dir = ''
+  keys = set()
+  for root, version, sweeps in (('a', 'v1.0-mini', 3), ('b', 'v1.0-mini', 3),
+                                ('a', 'v1.0-trainval', 3), ('a', 'v1.0-mini', 1)):
+    cfg.dataroot, cfg.version, cfg.data.radar_sweeps = str(tmp_path / root), version, sweeps
+    keys.add(cache.cache_dir(cfg))
+  assert len(keys) == 4
+  cfg.cache_dir = str(tmp_path / 'mine')
+  assert cache.cache_dir(cfg) == tmp_path / 'mine'   # an explicit folder is used as given
+
+
+def test_cache_of_another_dataset_is_refused(synth_root, real_root, tmp_path):
+  cfg = synthetic_small.get_config()
+  out = tmp_path / 'cache'
+  convert.convert(str(synth_root), 'v1.0-mini', out, ('CAM_FRONT',), cfg.data, progress=False,
+                  scene_names=['scene-0103'])
+  before = sorted(p.name for p in out.rglob('*'))
+  with pytest.raises(nuscenes_reader.DataError, match='dataroot'):
+    convert.convert(str(real_root), 'v1.0-mini', out, ('CAM_FRONT',), cfg.data, progress=False)
+  assert sorted(p.name for p in out.rglob('*')) == before   # nothing written or removed
+
+
+def test_checkpoint_cache_is_not_reused_for_another_dataset(tmp_path):
+  work = tmp_path / 'train'
+  work.mkdir()
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version, cfg.cache_dir = str(tmp_path / 'a'), 'v1.0-mini', 'runs/x/cache'
+  (work / 'config.json').write_text(json.dumps(cfg.to_dict(), default=list))
+  same = track_lib.run_config(str(work), None, [], str(tmp_path / 'a'), 'v1.0-mini')
+  assert same.cache_dir == 'runs/x/cache'
+  for root, version in (('b', 'v1.0-mini'), ('a', 'v1.0-trainval')):
+    other = track_lib.run_config(str(work), None, [], str(tmp_path / root), version)
+    assert other.cache_dir == '' and isinstance(other, ml_collections.ConfigDict)
+  given = track_lib.run_config(str(work), None, ['--config.cache_dir=C'], str(tmp_path / 'b'),
+                               'v1.0-mini')
+  assert given.cache_dir == 'C'
+
+
+def test_failed_track_leaves_no_output(synth_root, gt_cache, tmp_path):
+  cfg = _config(synth_root, gt_cache)
+  with pytest.raises(ValueError):
+    track_lib.track(cfg, tmp_path / 'out', detections='gt', noise='center_px=-1', split=SPLIT)
+  assert not (tmp_path / 'out').exists()
