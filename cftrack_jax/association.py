@@ -299,7 +299,7 @@ def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, be
 
   Each step of the row loop computes the cost of its one row against the M tracks (the same
   `pair_costs`), so a frame costs (valid rows) x M instead of K x M, and nothing [K,M] is ever
-  written. The fastest exact greedy on CPU (eval/bench_track.py). Returns row_to_col [K] i32.
+  written. The fastest exact greedy on CPU (eval/bench/track.py). Returns row_to_col [K] i32.
   """
   if gate not in GATES:
     raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
@@ -336,7 +336,7 @@ def greedy_match(costs: Costs, method: str = 'auto') -> jax.Array:
 
   method: 'rounds' (`_greedy_rounds`: a few wide steps), 'sequential' (one narrow step per
   valid row) or 'auto': sequential on CPU, where XLA's per-iteration overhead is small and the
-  narrow steps win (eval/bench_track.py), rounds on accelerators, where every while-loop
+  narrow steps win (eval/bench/track.py), rounds on accelerators, where every while-loop
   iteration costs a round trip to the host. Both give the same matches.
   """
   if _greedy_method(method) == 'rounds':

@@ -13,7 +13,7 @@ Units are the tracker's: positions are converted from the augmented output map b
 full-resolution pixels (the affine's scale), depth to metres (the scale augmentation undone), so
 the learned weights are the px^-2, m^-2 and (m/s)^-2 that `cftrack track` uses. At the optimum
 the softmin is the posterior over candidates, i.e. alpha = 1 / (2 s_p^2) and so on for the
-errors' per-axis variances (eval/learn_association.py checks that on controlled data).
+errors' per-axis variances (eval/studies/learn_association.py checks that on controlled data).
 
 The weights live in the params as `params['association']['log_weights']` = [log alpha,
 log beta, log delta, dustbin cost] / LOG_SCALE, trained with everything else when

@@ -22,7 +22,7 @@ _COMMANDS = {
     'eval': ('eval.evaluate', "evaluate results with the devkit's TrackingEval/DetectionEval"),
     'demo': ('eval.demo', 'synthetic data -> train -> track -> evaluate -> pictures'),
     'viz': ('cftrack_jax.viz', "draw one scene's tracks: camera + BEV frames and a video"),
-    'bench': ('eval.bench', 'benchmarks against the reference procedures'),
+    'bench': ('eval.bench.suite', 'benchmarks against the reference procedures'),
 }
 # The project's error types (module, class name): bad input, printed as one line. Only a class
 # whose module is imported can have been raised, so none is imported to catch it.
@@ -36,7 +36,7 @@ _ERRORS = (
     ('train.trainer', 'TrainError'),
     ('eval.track', 'TrackError'),
     ('eval.validate', 'ResultsError'),
-    ('eval.bench', 'BenchError'),
+    ('eval.bench.suite', 'BenchError'),
 )
 
 
@@ -178,7 +178,7 @@ def _dispatch(args: argparse.Namespace, command_argv: list[str]) -> int:
     return int(module.main(command_argv, debug=args.debug) or 0)
   code = int(module.run(args) or 0)
   if args.command == 'eval' and args.ablation and code == 0:
-    code = int(importlib.import_module('eval.ablation').run(args) or 0)
+    code = int(importlib.import_module('eval.studies.ablation').run(args) or 0)
   return code
 
 

@@ -93,7 +93,7 @@ def get_config() -> ml_collections.ConfigDict:
 
   c.track = t = ml_collections.ConfigDict()
   t.num_slots = 128                  # M
-  # Weights/coasting chosen on synthetic mini_train: python -m eval.ablation_association --study
+  # Weights/coasting chosen on synthetic mini_train: python -m eval.studies.association --study
   t.alpha = 1.0                      # px^-2
   t.beta = 0.0                       # m^-2
   t.delta = 16.0                     # (m/s)^-2

@@ -21,7 +21,7 @@ from configs import synthetic_small
 from cftrack_jax import viz
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import synth
-from eval import ablation
+from eval.studies import ablation
 from eval import evaluate
 from eval import track as track_lib
 from train import cftrack_task

@@ -1,7 +1,7 @@
-"""Smoke tests of `cftrack bench` (eval/bench.py): the command, its JSON and its table.
+"""Smoke tests of `cftrack bench` (eval/bench/suite.py): the command, its JSON and its table.
 
 Only the cheapest benchmark runs here (`bench data --quick`, on the shared synthetic world via
-$CFTRACK_NUSCENES_REAL, which eval/bench_data.py honours); the heavy ones are run by hand for
+$CFTRACK_NUSCENES_REAL, which eval/bench/data.py honours); the heavy ones are run by hand for
 BENCHMARKS.md.
 """
 
@@ -14,7 +14,7 @@ import jax
 import pytest
 
 from cftrack_jax import cli
-from eval import bench
+from eval.bench import suite
 
 
 @pytest.fixture(scope='module')
@@ -55,14 +55,14 @@ def test_json_is_flat_and_names_ratios_speedup(data_quick):
 
 
 def test_figures_are_checked():
-  ok = bench._check_flat('x', {'fusion_speedup': 2.0, 'hw': (1, 2)})
+  ok = suite._check_flat('x', {'fusion_speedup': 2.0, 'hw': (1, 2)})
   assert ok == {'fusion_speedup': 2.0, 'hw': [1, 2]}
-  with pytest.raises(bench.BenchError, match="'speedup_fusion'.*<what>_speedup"):
-    bench._check_flat('x', {'speedup_fusion': 2.0})
-  with pytest.raises(bench.BenchError, match="'nested'.*flat"):
-    bench._check_flat('x', {'nested': {'a': 1}})
-  with pytest.raises(bench.BenchError, match='returned list'):
-    bench._check_flat('x', [1.0])
+  with pytest.raises(suite.BenchError, match="'speedup_fusion'.*<what>_speedup"):
+    suite._check_flat('x', {'speedup_fusion': 2.0})
+  with pytest.raises(suite.BenchError, match="'nested'.*flat"):
+    suite._check_flat('x', {'nested': {'a': 1}})
+  with pytest.raises(suite.BenchError, match='returned list'):
+    suite._check_flat('x', [1.0])
 
 
 def test_unknown_benchmark_is_refused(capsys):
@@ -70,14 +70,14 @@ def test_unknown_benchmark_is_refused(capsys):
     cli.main(['bench', 'nope'])
   assert e.value.code == 2
   assert "invalid choice: 'nope'" in capsys.readouterr().err
-  with pytest.raises(bench.BenchError, match="unknown benchmark 'nope'.*data, model, track"):
-    bench.run_benchmark('nope')
+  with pytest.raises(suite.BenchError, match="unknown benchmark 'nope'.*data, model, track"):
+    suite.run_benchmark('nope')
 
 
 def test_table_has_a_row_per_figure_with_its_unit():
   fig = {'association_speedup': 3.25, 'small_examples_per_s': 4.0, 'track_ms_per_frame': 1.5,
          'eval_parallel_s': 2.0, 'eval_identical': True, 'small_input': '224x128'}
-  rows = bench.table(fig).splitlines()[2:]
+  rows = suite.table(fig).splitlines()[2:]
   assert len(rows) == len(fig)
   got = {r.split()[0]: r.split()[1:] for r in rows}
   assert got == {'association_speedup': ['3.25', 'x'], 'small_examples_per_s': ['4', 'examples/s'],
@@ -89,5 +89,5 @@ def test_cpu_model_reads_cpuinfo(tmp_path):
   info = tmp_path / 'cpuinfo'
   info.write_text('processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU @ 1.00GHz\n\n'
                   'processor\t: 1\nmodel name\t: Test CPU @ 1.00GHz\n')
-  assert bench.cpu_model(info) == 'Test CPU @ 1.00GHz'
-  assert bench.cpu_model(tmp_path / 'missing')  # falls back to the platform's name
+  assert suite.cpu_model(info) == 'Test CPU @ 1.00GHz'
+  assert suite.cpu_model(tmp_path / 'missing')  # falls back to the platform's name

@@ -1,9 +1,9 @@
 """Frustum fusion against a per-object NumPy loop of the reference procedure (digest §3.1-3.4).
 
-The reference functions (eval/reference.py) are written from the digest, object by object with
+The reference functions (eval/bench/reference.py) are written from the digest, object by object with
 NumPy slicing on CHW maps (negative slice starts included), and serve as the independent oracle
 for both `parity=True` (CenterFusion exactly) and `parity=False` (the paper's procedure). They are
-also the baseline of eval/bench_model.py.
+also the baseline of eval/bench/model.py.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pytest
 
 from cftrack_jax import types
 from cftrack_jax.model import fusion
-from eval.reference import (CALIB, FULL_H, FULL_W, H, TRANS_OUT, W, make_config, random_outputs,
+from eval.bench.reference import (CALIB, FULL_H, FULL_W, H, TRANS_OUT, W, make_config, random_outputs,
                             random_pc_dep, ref_gt_pc_hm, ref_pred_pc_hm)
 
 

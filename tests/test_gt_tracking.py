@@ -11,7 +11,7 @@ and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for eve
   points to objects whose side alone is in view (a bus alongside, no corner in the image). The
   restriction is made before the devkit builds (and interpolates) its tracks. Everything the
   export writes is scored: a box the devkit does not evaluate would be a false positive.
-* The association ablation's path (eval/ablation_association.py) on the real fixture, with the
+* The association ablation's path (eval/studies/association.py) on the real fixture, with the
   devkit's ground truth restricted to the boxes fed.
 """
 
@@ -39,7 +39,7 @@ from cftrack_jax import geometry
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
-from eval import ablation_association as ab
+from eval.studies import association as ab
 from eval import track as track_lib
 from eval import validate
 

@@ -1,12 +1,12 @@
 """Learning the association weights through the soft association recovers the Gaussian
-negative log-likelihood's weights (eval/learn_association.py)."""
+negative log-likelihood's weights (eval/studies/learn_association.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from eval import learn_association as la
+from eval.studies import learn_association as la
 
 
 @pytest.mark.parametrize('noise', [la.PairNoise(), la.PairNoise(center_px=2.0, depth_m=0.5,

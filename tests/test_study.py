@@ -1,4 +1,4 @@
-"""The association study driver (eval/ablation_association.py --study) on the small synth world.
+"""The association study driver (eval/studies/association.py --study) on the small synth world.
 
 The study's fast scorer must give the devkit's own numbers (`evaluate_tracking`, TrackingEval
 with the restricted ground truth); the ground truth it feeds (`cftrack track --detections gt`'s
@@ -17,7 +17,7 @@ from nuscenes.utils.geometry_utils import BoxVisibility
 
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
-from eval import ablation_association as ab
+from eval.studies import association as ab
 
 
 @pytest.fixture(scope='module')

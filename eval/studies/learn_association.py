@@ -17,7 +17,7 @@ and the starting point for learning them end to end.
 frame's as detections, some objects born or gone) drawn with known noise; `analytic_weights` is
 the formula above. Run it:
 
-    python -m eval.learn_association [--center-px 4] [--disp-px 2] [--depth-m 1.5] [--vel-mps 0.5]
+    python -m eval.studies.learn_association [--center-px 4] [--disp-px 2] [--depth-m 1.5] [--vel-mps 0.5]
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ def learn_weights(noise: PairNoise, pairs: int = 256, seed: int = 0,
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog='python -m eval.learn_association', description=__doc__,
+  p = argparse.ArgumentParser(prog='python -m eval.studies.learn_association', description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   defaults = PairNoise()
   p.add_argument('--center-px', type=float, default=defaults.center_px)

@@ -3,21 +3,17 @@
 * forward_<config>_<node>_ms: jitted CFTrackNet inference (fusion from the heads' top-K included)
   per frame, at the config's resolution and batch 1, for node 'dcn' and 'conv'.
 * fusion: K = 100 objects on the 112x200 map. The reference is CenterFusion's per-object NumPy
-  loop (get_dist_thresh + pc_dep_to_hm, eval/reference.py), frame by frame; ours is
+  loop (get_dist_thresh + pc_dep_to_hm, eval/bench/reference.py), frame by frame; ours is
   `fusion.paint_pc_hm` vmapped over a batch of 16 frames, jitted, per frame amortised. Both get
   the same objects (the parity top-K boxes of random head outputs) and must paint identical maps.
   fusion_speedup = reference time / our time.
 
-  python -m eval.bench_model [--quick] [--json FILE]
+  cftrack bench model [--quick] [--json FILE]
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
-import json
-import pathlib
-import sys
 import time
 
 import jax
@@ -28,8 +24,8 @@ from configs import paper_nuscenes
 from configs import synthetic_small
 from cftrack_jax.model import fusion
 from cftrack_jax.model import network
-from eval import bench
-from eval import reference
+from eval.bench import suite
+from eval.bench import reference
 
 def bench_forward(config, reps: int, seed: int = 0) -> float:
   """ms per frame of the jitted inference forward (batch 1) at the config's resolution."""
@@ -39,7 +35,7 @@ def bench_forward(config, reps: int, seed: int = 0) -> float:
   inputs['image'] = jnp.asarray(rng.integers(0, 256, inputs['image'].shape), jnp.uint8)
   inputs['pre_image'] = jnp.asarray(rng.integers(0, 256, inputs['image'].shape), jnp.uint8)
   forward = jax.jit(lambda v, x: network.CFTrackNet(config).apply(v, **x))
-  return bench.median_ms(lambda: forward(variables, inputs), reps)
+  return suite.median_ms(lambda: forward(variables, inputs), reps)
 
 
 def fusion_inputs(batch: int, k: int, seed: int = 0):
@@ -66,7 +62,7 @@ def bench_fusion(batch: int = 16, k: int = 100, reps: int = 10, seed: int = 0) -
   pcs, bbox, dep, thresh, valid = fusion_inputs(batch, k, seed)
   paint = jax.jit(jax.vmap(functools.partial(fusion.paint_pc_hm, max_pc_dist=60.0)))
   args = tuple(jnp.asarray(a) for a in (pcs, bbox, dep, thresh, valid))
-  ours_s = bench.median_ms(lambda: paint(*args), reps) / 1e3 / batch
+  ours_s = suite.median_ms(lambda: paint(*args), reps) / 1e3 / batch
 
   def reference_frame(i):
     pc = np.ascontiguousarray(pcs[i].transpose(2, 0, 1))
@@ -113,21 +109,3 @@ def bench_model(configs=('paper_nuscenes', 'synthetic_small'), nodes=('dcn', 'co
   res['params_' + configs[0]] = network.count_params(network.variable_shapes(cfg)['params'])
   res.update(bench_fusion(fusion_batch, fusion_k))
   return res
-
-
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument('--quick', action='store_true', help='fusion and the small config only')
-  p.add_argument('--json', default='', help='also write the figures to this file')
-  args = p.parse_args(argv)
-  configs = ('synthetic_small',) if args.quick else ('paper_nuscenes', 'synthetic_small')
-  res = bench_model(configs)
-  text = json.dumps(res, indent=2)
-  print(text)
-  if args.json:
-    pathlib.Path(args.json).write_text(text + '\n')
-  return 0
-
-
-if __name__ == '__main__':
-  sys.exit(main())

@@ -31,7 +31,7 @@ from nuscenes.eval.tracking.utils import category_to_tracking_name
 from nuscenes.nuscenes import NuScenes
 
 from cftrack_jax.data import nuscenes_reader
-from eval import bench
+from eval.bench import suite
 from eval import evaluate as ev_lib
 from eval import validate
 
@@ -93,7 +93,7 @@ def bench_eval(quick: bool = False, processes: int | None = None) -> dict:
   Returns: flat dict (see the module docstring).
   """
   scenes, samples = SIZES[bool(quick)]
-  root = bench.synthetic_root(scenes, samples)
+  root = suite.synthetic_root(scenes, samples)
   nusc = nuscenes_reader.load_nuscenes('v1.0-mini', root)
   tokens = validate.split_sample_tokens(nusc, SPLIT)
   results = gt_tracking_results(nusc, tokens)
@@ -126,7 +126,3 @@ def bench_eval(quick: bool = False, processes: int | None = None) -> dict:
       'eval_largest_class_share': per_class.most_common(1)[0][1] / sum(per_class.values()),
       'eval_dataset': f'synthetic {scenes} scenes x {samples} samples, split {SPLIT}',
   }
-
-
-if __name__ == '__main__':
-  print(json.dumps(bench_eval(), indent=1))

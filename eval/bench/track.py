@@ -21,7 +21,6 @@ Times are medians over `repeats` runs after a warm-up (compilation excluded).
 
 from __future__ import annotations
 
-import json
 import types as pytypes
 
 import jax
@@ -32,8 +31,8 @@ from cftrack_jax import association
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
-from eval import bench
-from eval import reference
+from eval.bench import suite
+from eval.bench import reference
 
 
 def random_frames(frames: int = 64, k: int = 100, n_det: int = 40, m: int = 128, n_trk: int = 50,
@@ -89,8 +88,8 @@ def bench_association(frames: int = 64, repeats: int = 20) -> dict:
       'association_sequential_ms': on_matrix('sequential'),
       'association_rounds_ms': on_matrix('rounds'),
   }
-  out = {name: bench.median_ms(lambda: fn(dets, trks), repeats) for name, fn in variants.items()}
-  ref = bench.median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
+  out = {name: suite.median_ms(lambda: fn(dets, trks), repeats) for name, fn in variants.items()}
+  ref = suite.median_ms(lambda: [reference.centertrack_greedy(*c) for c in cases],
                         max(3, repeats // 4))
   # The benchmark compares equal work: check that every variant gives the reference's matches.
   for name, fn in variants.items():
@@ -141,8 +140,8 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
     detect_fn = gt_detections.detect
     params = gt_detections.Noise.create(center_px=2.0, drop=0.05, fp=1.0)
   cfg = tracking.TrackConfig.from_config({}, num_slots=num_slots, max_age=2)
-  scan = bench.median_ms(lambda: tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
-  loop = bench.median_ms(lambda: tracking.track_scene_loop(detect_fn, params, scene, cfg),
+  scan = suite.median_ms(lambda: tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
+  loop = suite.median_ms(lambda: tracking.track_scene_loop(detect_fn, params, scene, cfg),
                     max(2, repeats // 2))
   out = {'track_scene_ms': scan, 'track_loop_ms': loop, 'track_scene_speedup': loop / scan,
          'track_ms_per_frame': scan / frames, 'track_frames': frames,
@@ -151,7 +150,7 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
     state = tracking.init_state(num_slots, input_hw)
     pre_hm = jnp.zeros(tuple(input_hw) + (1,), jnp.float32)
     det_all = jax.jit(jax.vmap(lambda f, e: detect_fn(params, f, pre_hm, state.pre_image, e)))
-    det_ms = bench.median_ms(lambda: det_all(scene.frames, scene.extra), repeats)
+    det_ms = suite.median_ms(lambda: det_all(scene.frames, scene.extra), repeats)
     out.update(detect_ms_per_frame=det_ms / frames, detect_share=det_ms / scan)
   return out
 
@@ -163,22 +162,3 @@ def bench_track(frames: int = 64, scene_frames: int = 40, repeats: int = 20, det
   out.update(bench_association(frames, repeats))
   out.update(bench_scene(scene_frames, max(3, repeats // 4), detect_fn, params))
   return out
-
-
-def main(argv=None) -> int:
-  import argparse  # pylint: disable=g-import-not-at-top
-  p = argparse.ArgumentParser(description='Benchmark the association and the scene scan.')
-  p.add_argument('--json', default='')
-  p.add_argument('--repeats', type=int, default=20)
-  args = p.parse_args(argv)
-  figures = bench_track(repeats=args.repeats)
-  text = json.dumps(figures, indent=1)
-  print(text)
-  if args.json:
-    with open(args.json, 'w') as f:
-      f.write(text)
-  return 0
-
-
-if __name__ == '__main__':
-  raise SystemExit(main())

@@ -2,11 +2,11 @@
 
 Each benchmark lives in its own module and returns a flat dict of figures:
 
-  data   eval/bench_data.py   conversion and the grain pipeline on the real nuScenes fixture
-  model  eval/bench_model.py  the forward pass, and the in-graph frustum fusion vs its NumPy loop
-  track  eval/bench_track.py  the jitted association and the scene scan vs CenterTrack's loop
-  train  eval/bench_train.py  examples/s, compile time and peak memory of the jitted train step
-  eval   eval/bench_eval.py   the devkit's sequential TrackingEval vs the per-class process pool
+  data   eval/bench/data.py   conversion and the grain pipeline on the real nuScenes fixture
+  model  eval/bench/model.py  the forward pass, and the in-graph frustum fusion vs its NumPy loop
+  track  eval/bench/track.py  the jitted association and the scene scan vs CenterTrack's loop
+  train  eval/bench/train.py  examples/s, compile time and peak memory of the jitted train step
+  eval   eval/bench/evaluation.py   the devkit's sequential TrackingEval vs the per-class process pool
 
 This dispatcher adds what makes figures comparable across runs: the machine (CPU model, cores,
 the load average when the benchmark started, jax backend and device kind) and the flags. A ratio
@@ -28,20 +28,20 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 _CONFIGS = ROOT / 'configs'
 # name -> (module, function, keyword arguments of the full run, of the --quick run). Arguments a
 # module's function does not take are dropped (`_call`), so a module may grow or lose options
 # without breaking the command.
 BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
-    'data': ('eval.bench_data', 'bench_data', {},
+    'data': ('eval.bench.data', 'bench_data', {},
              {'batches': 2, 'configs': {'small': _CONFIGS / 'synthetic_small.py'}, 'quick': True}),
-    'model': ('eval.bench_model', 'bench_model', {},
+    'model': ('eval.bench.model', 'bench_model', {},
               {'configs': ('synthetic_small',), 'small_reps': 2, 'quick': True}),
-    'track': ('eval.bench_track', 'bench_track', {},
+    'track': ('eval.bench.track', 'bench_track', {},
               {'frames': 16, 'scene_frames': 10, 'repeats': 4, 'quick': True}),
-    'train': ('eval.bench_train', 'bench_train', {'quick': False}, {'quick': True}),
-    'eval': ('eval.bench_eval', 'bench_eval', {'quick': False}, {'quick': True}),
+    'train': ('eval.bench.train', 'bench_train', {'quick': False}, {'quick': True}),
+    'eval': ('eval.bench.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
 }
 
 

@@ -25,7 +25,6 @@ would cost more than the whole small benchmark, the JSON says `paper_skipped: 'n
 
 from __future__ import annotations
 
-import json
 import resource
 import time
 
@@ -34,7 +33,7 @@ import numpy as np
 
 from configs import paper_nuscenes
 from configs import synthetic_small
-from eval import bench
+from eval.bench import suite
 from train import cftrack_task
 from train import sharding
 from train import trainer
@@ -49,7 +48,7 @@ def _device_peak_mib() -> float | None:
 
 def _prepare(cfg, scenes: int, samples_per_scene: int):
   """cfg pointed at a synthetic dataset under runs/bench/, with its own cache directory."""
-  root = bench.synthetic_root(scenes, samples_per_scene)
+  root = suite.synthetic_root(scenes, samples_per_scene)
   cfg.dataroot = str(root)
   cfg.version = 'v1.0-mini'
   cfg.cache_dir = str(root.parent / f'cache-{root.name}-{cfg.data.input_w}x{cfg.data.input_h}')
@@ -129,7 +128,3 @@ def bench_train(quick: bool = False) -> dict:
     out['paper_skipped'] = 'no accelerator'
   out['peak_host_rss_mib'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   return out
-
-
-if __name__ == '__main__':
-  print(json.dumps(bench_train(quick=True), indent=1))

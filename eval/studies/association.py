@@ -25,7 +25,7 @@ degree annotations cover (the real fixture has CAM_FRONT only).
 over beta, delta, max_age and propagate on synthetic mini_train only (AMOTA, ties by IDS), then
 the variant table and a centre-noise sweep on held-out synthetic mini_val and the real fixture:
 
-  python -m eval.ablation_association --study --synth runs/synth \\
+  python -m eval.studies.association --study --synth runs/synth \\
       --real ../shared/fixtures/nuscenes_real --out runs/study/study.json
 
 The study scores with `score`: the devkit's own loading, filtering and per-class accumulation,
@@ -502,7 +502,7 @@ def run_study(args) -> int:
                            nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val'))
   report = study(train, heldout, seeds, noise, grid, _floats(args.center_px), search_seeds,
                  log=log)
-  report['command'] = 'python -m eval.ablation_association ' + ' '.join(args.argv)
+  report['command'] = 'python -m eval.studies.association ' + ' '.join(args.argv)
   text = markdown(report)
   print(text)
   if args.out:
@@ -552,7 +552,7 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-  """python -m eval.ablation_association --root ROOT [--root ...] [--json FILE] | --study ..."""
+  """python -m eval.studies.association --root ROOT [--root ...] [--json FILE] | --study ..."""
   argv = sys.argv[1:] if argv is None else list(argv)
   p = build_parser()
   args = p.parse_args(argv)

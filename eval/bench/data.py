@@ -18,7 +18,7 @@ import pathlib
 import tempfile
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 CONFIGS = {'paper': ROOT / 'configs' / 'paper_nuscenes.py',
            'small': ROOT / 'configs' / 'synthetic_small.py'}
 
@@ -67,8 +67,3 @@ def bench_data(dataroot: str | os.PathLike | None = None, version: str = 'v1.0-m
     out[f'{name}_input_w'], out[f'{name}_input_h'] = float(cfg.data.input_w), float(
         cfg.data.input_h)
   return out
-
-
-if __name__ == '__main__':
-  import json  # pylint: disable=g-import-not-at-top
-  print(json.dumps(bench_data(), indent=1))
