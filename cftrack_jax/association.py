@@ -1,6 +1,6 @@
 """Fixed-size association of K detections to M track slots (CFTrack's greedy matcher).
 
-The cost of pairing detection i with track j (DESIGN.md "Association") is
+The cost of pairing detection i with track j (docs/design.md §8) is
 
     cost[i, j] = alpha * |p_i + D_i - p_j|^2 + beta * (d_i - d_j')^2 + delta * |v_i - v_j|^2
 

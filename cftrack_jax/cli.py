@@ -21,8 +21,18 @@ _COMMANDS = {
     'track': ('eval.track', 'track every scene of a split and export nuScenes results'),
     'eval': ('eval.evaluate', "evaluate results with the devkit's TrackingEval/DetectionEval"),
     'demo': ('eval.demo', 'synthetic data -> train -> track -> evaluate -> pictures'),
-    'viz': ('cftrack_jax.viz', "draw one scene's tracks: camera + BEV frames and a video"),
+    'viz': ('cftrack_jax.viz.cli', "draw one scene's tracks: camera + BEV frames and a video"),
     'bench': ('eval.bench.suite', 'benchmarks against the reference procedures'),
+    'study': ('eval.studies', 'the studies behind the defaults (association weights)'),
+}
+# cftrack study <name>: (module whose run(args) does the work, one-line help)
+_STUDIES = {
+    'association': ('eval.studies.association', 'choose the association weights on perturbed '
+                    'ground truth (docs/association_study.md)'),
+    'gt-ablation': ('eval.studies.association',
+                    'the five association variants on perturbed ground truth of each --root'),
+    'learn-association': ('eval.studies.learn_association',
+                          'learn alpha, beta, delta through the soft association'),
 }
 # The project's error types (module, class name): bad input, printed as one line. Only a class
 # whose module is imported can have been raised, so none is imported to catch it.
@@ -68,12 +78,8 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
-  p.add_argument('--config', required=True, help='configs/X.py')
-  p.add_argument('--workdir', required=True, help='run folder (resumed if it has checkpoints)')
-  p.add_argument('--coordinator', help='multi-host: coordinator host:port')
-  p.add_argument('--num_processes', type=int, help='multi-host: number of processes')
-  p.add_argument('--process_id', type=int, help='multi-host: this process index')
-  p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.batch_size=16).'
+  from train import config_util  # pylint: disable=g-import-not-at-top (imports no JAX)
+  config_util.add_train_flags(p)
 
 
 def _add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None:
@@ -134,9 +140,72 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
   p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
 
 
+def _numbers(kind: type):
+  """A comma-separated list of `kind` numbers ('0,4,16' -> (0.0, 4.0, 16.0))."""
+  return lambda text: tuple(kind(t) for t in _csv(text))
+
+
+def _join(values) -> str:
+  return ','.join(f'{v:g}' for v in values)
+
+
+def _add_study(p: argparse.ArgumentParser) -> None:
+  from configs.studies import association as study_config  # pylint: disable=g-import-not-at-top
+  c = study_config.get_config()   # the studies' settings: the flags' defaults
+  noise = lambda values: ','.join(f'{k}={v:g}' for k, v in values.items())
+  sub = p.add_subparsers(dest='study', required=True, metavar='STUDY')
+  studies = {name: sub.add_parser(name, help=help_text, description=help_text,
+                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+             for name, (_, help_text) in _STUDIES.items()}
+  for name, q in studies.items():
+    q.set_defaults(study_module=_STUDIES[name][0])
+    q.epilog = 'Defaults: configs/studies/association.py.'
+
+  q = studies['association']
+  q.add_argument('--synth', default=c.synth, help='synthetic dataroot (mini_train, mini_val)')
+  q.add_argument('--real', default=c.real, help="real held-out dataroot ('' to skip)")
+  q.add_argument('--version', default=c.version, help='nuScenes version of both dataroots')
+  q.add_argument('--out', default=c.out, help='report JSON (and the same name .md)')
+  q.add_argument('--cache', default='',
+                 help='JSON file of evaluated rows, reused by a rerun (e.g. runs/study/cache.json)')
+  q.add_argument('--noise', default=noise(c.noise),
+                 help='gt noise k=v,... (gt_detections.Noise; the seed is each run\'s)')
+  q.add_argument('--seeds', type=_numbers(int), default=_join(c.seeds),
+                 help='noise seeds of the held-out tables')
+  q.add_argument('--search-seeds', type=_numbers(int), default=_join(c.search_seeds),
+                 help='noise seeds of the search on mini_train')
+  q.add_argument('--grid', default=c.grid.mode, choices=('coordinate', 'full'),
+                 help='beta x delta search: coordinate (beta, then delta) or the full product')
+  q.add_argument('--betas', type=_numbers(float), default=_join(c.grid.betas),
+                 help='depth weights searched (m^-2)')
+  q.add_argument('--deltas', type=_numbers(float), default=_join(c.grid.deltas),
+                 help='velocity weights searched ((m/s)^-2)')
+  q.add_argument('--ages', type=_numbers(int), default=_join(c.grid.ages),
+                 help='max_age values of the coasting search')
+  q.add_argument('--center-px', type=_numbers(float), default=_join(c.center_px),
+                 help='the centre-noise sweep')
+
+  q = studies['gt-ablation']
+  q.add_argument('--root', action='append', required=True,
+                 help='a nuScenes-layout dataroot (repeat for several)')
+  q.add_argument('--version', default=c.version, help='nuScenes version')
+  q.add_argument('--split', default=c.gt_ablation.split, help='devkit split')
+  q.add_argument('--noise', default=noise(c.gt_ablation.noise), help='gt noise k=v,...')
+  q.add_argument('--json', default='', help='also write the table (JSON) here')
+
+  q = studies['learn-association']
+  for key, what in (('center_px', 'detection and track centres (px)'),
+                    ('disp_px', 'the displacement (px)'), ('depth_m', 'depths (m)'),
+                    ('vel_mps', 'velocities (m/s)')):
+    q.add_argument('--' + key.replace('_', '-'), type=float,
+                   default=c.learn_association.noise[key], help=f'noise std of {what}')
+  q.add_argument('--pairs', type=int, default=c.learn_association.pairs, help='frame pairs')
+  q.add_argument('--seed', type=int, default=c.learn_association.seed, help='data seed')
+
+
 _ADDERS = {'synth': _add_synth, 'convert': _add_convert, 'train': _add_train,
            'track': _add_track, 'eval': _add_eval, 'demo': _add_demo, 'viz': _add_viz,
-           'bench': _add_bench}
+           'bench': _add_bench, 'study': _add_study}
 # Subcommands that take free --config.key=value overrides after their flags.
 _OVERRIDES = ('train', 'track')
 
@@ -162,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.error(f'unrecognized arguments: {" ".join(unknown or overrides)}')
   args.overrides = overrides
   try:
-    return _dispatch(args, argv[argv.index(args.command) + 1:])
+    return _dispatch(args)
   except Exception as e:  # pylint: disable=broad-except
     if args.debug or not isinstance(e, _project_errors()):
       raise
@@ -171,11 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-def _dispatch(args: argparse.Namespace, command_argv: list[str]) -> int:
-  """Runs the subcommand; command_argv: the arguments after its name."""
+def _dispatch(args: argparse.Namespace) -> int:
+  """Runs the subcommand."""
   module = importlib.import_module(_COMMANDS[args.command][0])
-  if args.command == 'train':  # the trainer parses its own command line (multi-host flags)
-    return int(module.main(command_argv, debug=args.debug) or 0)
+  if args.command == 'train':  # the trainer reads the flags parsed here (and args.overrides)
+    return int(module.main(args, debug=args.debug) or 0)
   code = int(module.run(args) or 0)
   if args.command == 'eval' and args.ablation and code == 0:
     code = int(importlib.import_module('eval.studies.ablation').run(args) or 0)

@@ -55,16 +55,33 @@ def sequence_boxes(outputs, cam_to_ego, ego_to_global, sample_tokens: Sequence[s
     kind: 'tracking' or 'detection'.
   Returns: {sample_token: [box dict, ...]} (unsorted, not capped).
   """
+  f64 = lambda x: np.asarray(x, np.float64)
+  trans, size, rot, vel = geometry.camera_boxes_to_global(
+      f64(outputs.location), f64(outputs.dim), f64(outputs.rot_y), f64(outputs.velocity),
+      f64(cam_to_ego), f64(ego_to_global))
+  return _boxes(outputs, trans, size, rot, vel, sample_tokens, kind)
+
+
+def world_sequence_boxes(outputs, sample_tokens: Sequence[str | None],
+                         kind: str = 'tracking') -> dict[str, list[dict]]:
+  """Result boxes of one scene tracked in the global frame (scene_tracking.WorldOutput [T,M]:
+  location, dim (h, w, l), yaw about global z, velocity), per sample token; as sequence_boxes."""
+  yaw = np.asarray(outputs.yaw, np.float64)
+  dim = np.asarray(outputs.dim, np.float64)
+  rot = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], -1)
+  return _boxes(outputs, np.asarray(outputs.location, np.float64),
+                np.stack([dim[..., 1], dim[..., 2], dim[..., 0]], -1), rot,
+                np.asarray(outputs.velocity, np.float64)[..., :2], sample_tokens, kind)
+
+
+def _boxes(outputs, trans, size, rot, vel, sample_tokens, kind: str) -> dict[str, list[dict]]:
+  """{token: [box dict]} of the valid slots [T,M] of `outputs`, global boxes given."""
   if kind not in ('tracking', 'detection'):
     raise ExportError(f"export kind must be 'tracking' or 'detection', got {kind!r}")
   valid = np.asarray(outputs.valid, bool)
   t = valid.shape[0]
   if len(sample_tokens) != t:
     raise ExportError(f'sample_tokens has {len(sample_tokens)} entries, outputs have {t} frames')
-  f64 = lambda x: np.asarray(x, np.float64)
-  trans, size, rot, vel = geometry.camera_boxes_to_global(
-      f64(outputs.location), f64(outputs.dim), f64(outputs.rot_y), f64(outputs.velocity),
-      f64(cam_to_ego), f64(ego_to_global))
   cls = np.asarray(outputs.cls)
   score = np.asarray(outputs.score, np.float64)
   ids = np.asarray(outputs.id)

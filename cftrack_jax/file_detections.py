@@ -11,22 +11,22 @@ Host side, NumPy.
 
 from __future__ import annotations
 
-import json
-import math
 import pathlib
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 
 import numpy as np
 from pyquaternion import Quaternion
 
 from cftrack_jax import geometry
+from cftrack_jax import results_format
 from cftrack_jax import types
 
 MIN_DEPTH = 0.5   # m: boxes closer to the camera plane than this are not projected
-# | |q| - 1 | allowed for a box's rotation quaternion: float32 round trips stay far below it, a
-# zero or unnormalised quaternion does not (the same tolerance as eval/validate.py).
-QUATERNION_TOL = 1e-3
+# | |q| - 1 | allowed for a box's rotation quaternion (what `cftrack eval` accepts too).
+QUATERNION_TOL = results_format.QUATERNION_TOL
+# The fields of a box that the tracker reads (`velocity` too, when given; NaN = unknown).
+READS = ('translation', 'size', 'rotation', 'detection_name', 'detection_score')
 
 
 class DetectionsFileError(ValueError):
@@ -39,32 +39,18 @@ def load_results(path) -> dict:
   A box needs `translation` (3 finite numbers, global m), `size` (3 finite numbers > 0, w l h
   in m), `rotation` (a unit quaternion w x y z: |norm - 1| <= QUATERNION_TOL), `detection_name`
   (one of the 10 classes) and `detection_score` (a number in [0, 1]); `velocity`, when given,
-  is 2 numbers (NaN = unknown, read as 0). Anything else is a DetectionsFileError naming the
-  file, the sample token, the box index, the field and its value (eval/validate.py's wording).
+  is 2 numbers (NaN = unknown, read as 0). The first problem is a DetectionsFileError naming
+  the file, the sample token, the box index, the field and its value (results_format's checks:
+  the rules of `cftrack eval`).
   """
   path = pathlib.Path(path)
-  try:
-    data = json.loads(path.read_text())
-  except (OSError, json.JSONDecodeError) as e:
-    raise DetectionsFileError(f'{path}: not a readable JSON file ({e})') from None
-  if not isinstance(data, dict) or not isinstance(data.get('results'), dict):
-    raise DetectionsFileError(f'{path}: no "results" mapping of sample tokens to boxes')
-  for token, boxes in data['results'].items():
-    if not isinstance(boxes, list):
-      raise DetectionsFileError(f'{path}: results[{token!r}] = {_show(boxes)}: must be a list '
-                                'of boxes')
-    for i, b in enumerate(boxes):
-      where = f'{path}: results[{token!r}][{i}]'
-      if not isinstance(b, dict):
-        raise DetectionsFileError(f'{where} = {_show(b)}: a box must be an object')
-      for field in ('translation', 'size', 'rotation', 'detection_name', 'detection_score'):
-        if field not in b:
-          raise DetectionsFileError(f'{where} has no {field!r}')
-      problem = next(_box_problems(b), None)
-      if problem is not None:
-        field, why = problem
-        raise DetectionsFileError(f'{where}.{field} = {_show(b[field])}: {why}')
-  return data['results']
+  results = results_format.results_of(results_format.load_json(path, DetectionsFileError), path,
+                                      DetectionsFileError)
+  problem = next(results_format.results_problems(results, 'detection', types.DETECTION_CLASSES,
+                                                 reads=READS), None)
+  if problem is not None:
+    raise DetectionsFileError(f'{path}: {problem}')
+  return results
 
 
 def check_tokens(results: dict, split_tokens: Iterable[str], path) -> dict:
@@ -76,58 +62,16 @@ def check_tokens(results: dict, split_tokens: Iterable[str], path) -> dict:
   """
   split = set(split_tokens)
   foreign = [t for t in results if t not in split]
+  first = results_format.first
   if len(foreign) == len(results):
     raise DetectionsFileError(
         f'{path}: none of its {len(results)} sample tokens is in the split ({len(split)} '
-        f'samples){": " + _first(foreign) if foreign else ""}; is it for another split or '
+        f'samples){": " + first(foreign) if foreign else ""}; is it for another split or '
         'dataset (--split, --dataroot)?')
   if foreign:
     print(f'warning: {path}: {len(foreign)} of its {len(results)} sample tokens are not in the '
-          f'split and are ignored: {_first(foreign)}', file=sys.stderr)
+          f'split and are ignored: {first(foreign)}', file=sys.stderr)
   return results
-
-
-def _number(x) -> bool:
-  return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _vector(v, n: int, finite: bool = True) -> bool:
-  """True if v is a list of n numbers (finite ones, unless finite=False: NaN allowed)."""
-  return (isinstance(v, (list, tuple)) and len(v) == n and all(_number(x) for x in v)
-          and all(math.isfinite(x) or (not finite and math.isnan(x)) for x in v))
-
-
-def _box_problems(b: dict) -> Iterator[tuple[str, str]]:
-  """Yields (field, why) for each bad value of a box that has every required field."""
-  if not _vector(b['translation'], 3):
-    yield 'translation', 'must be 3 finite numbers (global x, y, z in m)'
-  if not _vector(b['size'], 3):
-    yield 'size', 'must be 3 finite numbers (w, l, h in m)'
-  elif min(b['size']) <= 0:
-    yield 'size', 'every extent must be > 0'
-  q = b['rotation']
-  if not _vector(q, 4):
-    yield 'rotation', 'must be a quaternion of 4 finite numbers (w, x, y, z)'
-  elif abs(math.sqrt(sum(c * c for c in q)) - 1) > QUATERNION_TOL:
-    yield 'rotation', (f'not a unit quaternion (norm {math.sqrt(sum(c * c for c in q)):.6g}, '
-                       f'allowed 1 +- {QUATERNION_TOL:g})')
-  if b['detection_name'] not in types.DETECTION_CLASSES:
-    yield 'detection_name', 'is not a detection class'
-  score = b['detection_score']
-  if not (_number(score) and math.isfinite(score) and 0 <= score <= 1):
-    yield 'detection_score', 'must be a number in [0, 1]'
-  if 'velocity' in b and not _vector(b['velocity'], 2, finite=False):
-    yield 'velocity', 'must be 2 numbers (global vx, vy in m/s; NaN = unknown)'
-
-
-def _show(value, limit: int = 80) -> str:
-  text = repr(value)
-  return text if len(text) <= limit else text[:limit - 3] + '...'
-
-
-def _first(tokens: list[str], show: int = 5) -> str:
-  more = f', ... (+{len(tokens) - show} more)' if len(tokens) > show else ''
-  return ', '.join(tokens[:show]) + more
 
 
 def frame_detections(boxes: list[dict], calib, cam_to_ego, ego_to_global, image_wh,

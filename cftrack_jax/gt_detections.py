@@ -59,14 +59,7 @@ class Noise:
   @classmethod
   def create(cls, num_fp_slots: int = 8, **kw) -> 'Noise':
     """Noise from keyword values (missing keys are 0); unknown keys raise ValueError."""
-    bad = sorted(set(kw) - set(NOISE_KEYS))
-    if bad:
-      raise ValueError(f'unknown noise key(s) {bad}; known: {list(NOISE_KEYS)}')
-    for key in ('center_px', 'depth_m', 'velocity_mps', 'fp'):
-      if float(kw.get(key, 0.0)) < 0:
-        raise ValueError(f'noise {key} must be >= 0, got {kw[key]}')
-    if not 0.0 <= float(kw.get('drop', 0.0)) <= 1.0:
-      raise ValueError(f"noise drop must be in [0, 1], got {kw['drop']}")
+    _check_noise(kw)
     f = lambda k: jnp.float32(kw.get(k, 0.0))
     return cls(center_px=f('center_px'), depth_m=f('depth_m'),
                velocity_mps=f('velocity_mps'), drop=f('drop'), fp=f('fp'),
@@ -75,6 +68,12 @@ class Noise:
   @classmethod
   def parse(cls, text: str, num_fp_slots: int = 8) -> 'Noise':
     """From the command line's 'k=v,k=v' (e.g. 'center_px=2,drop=0.1,seed=3')."""
+    return cls.create(num_fp_slots=num_fp_slots, **cls.parse_values(text))
+
+  @staticmethod
+  def parse_values(text: str) -> dict[str, float]:
+    """The command line's 'k=v,k=v' as {key: float value}, keys and values checked as `create`
+    checks them (e.g. the association study keeps the values to vary them)."""
     kw = {}
     for item in filter(None, (s.strip() for s in text.split(','))):
       if '=' not in item:
@@ -84,7 +83,20 @@ class Noise:
         kw[key.strip()] = float(value)
       except ValueError as e:
         raise ValueError(f'--noise {key.strip()}: {value!r} is not a number') from e
-    return cls.create(num_fp_slots=num_fp_slots, **kw)
+    _check_noise(kw)
+    return kw
+
+
+def _check_noise(kw) -> None:
+  """ValueError unless kw holds known noise keys with values in range."""
+  bad = sorted(set(kw) - set(NOISE_KEYS))
+  if bad:
+    raise ValueError(f'unknown noise key(s) {bad}; known: {list(NOISE_KEYS)}')
+  for key in ('center_px', 'depth_m', 'velocity_mps', 'fp'):
+    if float(kw.get(key, 0.0)) < 0:
+      raise ValueError(f'noise {key} must be >= 0, got {kw[key]}')
+  if not 0.0 <= float(kw.get('drop', 0.0)) <= 1.0:
+    raise ValueError(f"noise drop must be in [0, 1], got {kw['drop']}")
 
 
 @struct.dataclass
@@ -219,6 +231,53 @@ def last_seen(boxes_seq, lookback: int = 3) -> list[types.Boxes]:
             getattr(prev, name)[i] = getattr(b, name)[j]
           found[i] = True
     out.append(prev.replace(mask=found))
+  return out
+
+
+def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3
+                    ) -> list[list[types.Boxes]]:
+  """last_seen for scene mode: where each camera's objects were at the previous sample, in
+  that camera's previous image, wherever in the scene they were last seen.
+
+  A perfect displacement head in camera c predicts the object's centre in c's previous image,
+  also for an object that another camera saw then (it enters c's view). So slot i of frame f of
+  camera c holds the object's latest sighting in frames f-lookback..f-1 by ANY camera, its
+  global centre projected into camera c as it was at frame f-1 (`center`; far outside the
+  image when behind the camera, where scene mode gates by ground distance anyway).
+
+  Args:
+    boxes_seqs: [C] lists of T Boxes (NumPy, camera frames) of one scene's cameras.
+    cam_to_global: [C,T,4,4] each camera's pose; calib: [C,3,4] intrinsics.
+  Returns: [C] lists of T Boxes, mask True where a sighting was found.
+  """
+  to_global = np.asarray(cam_to_global, np.float64)
+  c_n, t = len(boxes_seqs), len(boxes_seqs[0])
+  where_g = []   # per frame: {track_id: global centre}, from every camera
+  for f in range(t):
+    seen = {}
+    for c in range(c_n):
+      b = boxes_seqs[c][f]
+      loc = geometry.transform_points(to_global[c, f], np.asarray(b.location, np.float64))
+      seen.update({int(tid): loc[j] for j, tid in enumerate(b.track_id) if b.mask[j]})
+    where_g.append(seen)
+  out = []
+  for c in range(c_n):
+    rows = []
+    for f, cur in enumerate(boxes_seqs[c]):
+      prev = jax.tree.map(np.copy, cur)
+      found = np.zeros_like(cur.mask)
+      if f > 0 and cur.mask.any():   # (padding frames hold no box, and no pose)
+        to_cam = np.linalg.inv(to_global[c, f - 1])
+        for i, tid in enumerate(cur.track_id):
+          hit = next((where_g[g][int(tid)] for g in range(f - 1, max(f - lookback, 0) - 1, -1)
+                      if int(tid) in where_g[g]), None)
+          if cur.mask[i] and hit is not None:
+            p = geometry.transform_points(to_cam, hit[None])[0]
+            prev.center[i] = (geometry.project_to_image(p[None], np.asarray(calib[c]))[0]
+                              if p[2] > 0.5 else NEW_SHIFT)
+            found[i] = True
+      rows.append(prev.replace(mask=found))
+    out.append(rows)
   return out
 
 

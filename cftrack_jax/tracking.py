@@ -1,10 +1,10 @@
 """The tracker: TrackState lifecycle and the per-scene `lax.scan` of detect -> associate -> update.
 
-CenterTrack's tracker (reference §7) with fixed shapes. A (scene, camera) sequence owns M track
+CenterTrack's tracker (docs/reference.md §7) with fixed shapes. A (scene, camera) sequence owns M track
 slots (`types.TrackState`). Each frame:
 
 1. `render_pre_hm` draws the previous-detection heatmap from the active tracks (peak 1, radius
-   from the input-space box, CenterTrack §7.1);
+   from the input-space box, docs/reference.md §7.1);
 2. `detect_fn(params, frame, pre_hm, pre_image, extra) -> types.Detections` (the network +
    fusion + decode, or perturbed ground truth, `gt_detections.detect`);
 3. `update`: detections with score <= track_thresh are ignored (CenterTrack's out_thresh), the
@@ -37,7 +37,8 @@ cameras; `track_scene_loop` runs the same jitted `step` from Python, frame by fr
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import dataclasses
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +48,7 @@ from flax import struct
 from cftrack_jax import association
 from cftrack_jax import geometry
 from cftrack_jax import types
+from configs import paper_nuscenes
 
 ID_BLOCK = 1_000_000
 DetectFn = Callable[..., types.Detections]
@@ -55,33 +57,32 @@ DetectFn = Callable[..., types.Detections]
 @struct.dataclass
 class TrackConfig:
   """cfg.track as a pytree: the cost weights are traced (differentiable, no recompile when they
-  change); everything that changes control flow or shapes is static."""
+  change); everything that changes control flow or shapes is static. The fields have no
+  defaults: `from_config` takes each missing key from configs/paper_nuscenes.py's
+  `track_config()`, the one place of the tracker's defaults (and of what each key means)."""
   alpha: jax.Array
   beta: jax.Array
   delta: jax.Array
-  num_slots: int = struct.field(pytree_node=False, default=128)
-  gate: str = struct.field(pytree_node=False, default='area')
-  radius: float = struct.field(pytree_node=False, default=0.0)
-  matcher: str = struct.field(pytree_node=False, default='greedy')
-  new_thresh: float = struct.field(pytree_node=False, default=0.3)
-  track_thresh: float = struct.field(pytree_node=False, default=0.1)
-  pre_thresh: float = struct.field(pytree_node=False, default=0.1)
-  max_age: int = struct.field(pytree_node=False, default=0)
-  propagate: bool = struct.field(pytree_node=False, default=False)
-  report_lost: bool = struct.field(pytree_node=False, default=False)
+  num_slots: int = struct.field(pytree_node=False)
+  gate: str = struct.field(pytree_node=False)
+  radius: float = struct.field(pytree_node=False)
+  matcher: str = struct.field(pytree_node=False)
+  new_thresh: float = struct.field(pytree_node=False)
+  track_thresh: float = struct.field(pytree_node=False)
+  pre_thresh: float = struct.field(pytree_node=False)
+  max_age: int = struct.field(pytree_node=False)
+  propagate: bool = struct.field(pytree_node=False)
+  report_lost: bool = struct.field(pytree_node=False)
 
   @classmethod
   def from_config(cls, t, **overrides) -> 'TrackConfig':
-    """From cfg.track (an ml_collections.ConfigDict or a dict), with keyword overrides."""
-    get = lambda k, d: overrides.get(k, t.get(k, d))
-    out = cls(
-        alpha=jnp.float32(get('alpha', 1.0)), beta=jnp.float32(get('beta', 0.0)),
-        delta=jnp.float32(get('delta', 0.0)), num_slots=int(get('num_slots', 128)),
-        gate=str(get('gate', 'area')), radius=float(get('radius', 0.0)),
-        matcher=str(get('matcher', 'greedy')), new_thresh=float(get('new_thresh', 0.3)),
-        track_thresh=float(get('track_thresh', 0.1)), pre_thresh=float(get('pre_thresh', 0.1)),
-        max_age=int(get('max_age', 0)), propagate=bool(get('propagate', False)),
-        report_lost=bool(get('report_lost', False)))
+    """From cfg.track (an ml_collections.ConfigDict or a dict, possibly partial), with keyword
+    overrides; a key that neither gives is `paper_nuscenes.track_config()`'s. Keys that are
+    not fields (cfg.track.learned_weights, read by eval/track.py) are ignored."""
+    defaults = paper_nuscenes.track_config()
+    cast = {'jax.Array': jnp.float32, 'int': int, 'float': float, 'str': str, 'bool': bool}
+    out = cls(**{f.name: cast[f.type](overrides.get(f.name, t.get(f.name, defaults[f.name])))
+                 for f in dataclasses.fields(cls)})
     if out.gate not in association.GATES:
       raise ValueError(f'cfg.track.gate must be one of {association.GATES}, got {out.gate!r}')
     if out.matcher not in association.MATCHERS:
@@ -179,21 +180,35 @@ def _propagate(state: types.TrackState, calib, dt) -> types.TrackState:
                        bbox=jnp.concatenate([mid - half, mid + half], -1))
 
 
-def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
-           cfg: TrackConfig) -> tuple[types.TrackState, FrameOutput]:
-  """One tracker step (CenterTrack's Tracker.step with fixed shapes).
+class Slots(NamedTuple):
+  """What one frame does to each of the M track slots (`lifecycle`).
 
-  Args:
-    state: M track slots. dets: K detections in descending score order. frame: the current
-      frame (calib, image, timestamp, valid are read). cfg: TrackConfig.
-  Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
+  matched: [M] bool the slot took detection c2r; coast: [M] bool it stays unmatched (age + 1);
+  opened: [M] bool a new track opens in it; take: matched | opened; src: [M] i32 the detection
+  each taking slot copies (0 elsewhere); id, age, active: [M] i32 the slot's new values;
+  next_id: [] i32.
+  """
+  matched: jax.Array
+  coast: jax.Array
+  opened: jax.Array
+  take: jax.Array
+  src: jax.Array
+  id: jax.Array
+  age: jax.Array
+  active: jax.Array
+  next_id: jax.Array
+
+
+def lifecycle(state, dets, r2c, c2r, cfg: TrackConfig) -> Slots:
+  """CenterTrack's track lifecycle for one frame, with fixed shapes.
+
+  state: any track state with id, age, active [M] and next_id []; dets: K detections (valid,
+  score) in descending score order; r2c [K] / c2r [M]: the association (-1 = none). A matched
+  track takes its detection (age 1, active + 1); an unmatched detection with score > new_thresh
+  opens a track in a free slot (in score order, ids next_id, next_id + 1, ...); an unmatched
+  track coasts while its age stays <= max_age + 1; the rest of the slots are emptied (id -1).
   """
   m = state.id.shape[0]
-  first = state.time < 0
-  dt = jnp.where(first, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
-  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
-  r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
-                                   radius=cfg.radius, matcher=cfg.matcher, dt=dt)
   live = state.id >= 0
   matched = c2r >= 0
   coast = live & ~matched & (state.age <= cfg.max_age)  # age after this frame <= max_age + 1
@@ -209,27 +224,48 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
   opened = free & (slot_det >= 0)
   src = jnp.where(matched, c2r, jnp.where(opened, slot_det, 0))
   take = matched | opened
-  from_det = jax.tree.map(lambda x: x[src], dets)
-  old = _propagate(state, frame.calib, dt) if cfg.propagate else state
-
-  def pick(d, o):
-    sel = take.reshape(take.shape + (1,) * (d.ndim - 1))
-    return jnp.where(sel, d, o)
-
-  n_new = jnp.sum(opened)
   open_rank = jnp.cumsum(opened) - 1          # ids in free-slot order of the opened tracks
   new_id = jnp.where(matched | coast, state.id,
                      jnp.where(opened, state.next_id + open_rank, -1)).astype(jnp.int32)
+  return Slots(
+      matched=matched, coast=coast, opened=opened, take=take, src=src, id=new_id,
+      age=jnp.where(take, 1, jnp.where(coast, state.age + 1, 0)).astype(jnp.int32),
+      active=jnp.where(matched, state.active + 1, jnp.where(opened, 1, 0)).astype(jnp.int32),
+      next_id=(state.next_id + jnp.sum(opened)).astype(jnp.int32))
+
+
+def take_where(take, new, old):
+  """new where take [M] (broadcast over trailing axes), else old."""
+  return jnp.where(take.reshape(take.shape + (1,) * (new.ndim - 1)), new, old)
+
+
+def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
+           cfg: TrackConfig) -> tuple[types.TrackState, FrameOutput]:
+  """One tracker step (CenterTrack's Tracker.step with fixed shapes).
+
+  Args:
+    state: M track slots. dets: K detections in descending score order. frame: the current
+      frame (calib, image, timestamp, valid are read). cfg: TrackConfig.
+  Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
+  """
+  first = state.time < 0
+  dt = jnp.where(first, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
+  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
+                                   radius=cfg.radius, matcher=cfg.matcher, dt=dt)
+  slots = lifecycle(state, dets, r2c, c2r, cfg)
+  from_det = jax.tree.map(lambda x: x[slots.src], dets)
+  old = _propagate(state, frame.calib, dt) if cfg.propagate else state
+  pick = lambda d, o: take_where(slots.take, d, o)
+
   new = state.replace(
-      id=new_id,
+      id=slots.id,
       cls=pick(from_det.cls, old.cls), center=pick(from_det.center, old.center),
       bbox=pick(from_det.bbox, old.bbox), depth=pick(from_det.depth, old.depth),
       velocity=pick(from_det.velocity, old.velocity), score=pick(from_det.score, old.score),
       location=pick(from_det.location, old.location), dim=pick(from_det.dim, old.dim),
       rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
-      age=jnp.where(take, 1, jnp.where(coast, state.age + 1, 0)).astype(jnp.int32),
-      active=jnp.where(matched, state.active + 1, jnp.where(opened, 1, 0)).astype(jnp.int32),
-      next_id=(state.next_id + n_new).astype(jnp.int32),
+      age=slots.age, active=slots.active, next_id=slots.next_id,
       pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
   report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
   out = FrameOutput(

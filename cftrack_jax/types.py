@@ -2,7 +2,7 @@
 
 Every array has a fixed shape; lists of objects are padded and carry a mask. Leading batch
 dimensions (batch, frames, scenes, cameras) are added by stacking or by `vmap` and are not
-written below. Conventions (see DESIGN.md):
+written below. Conventions (see docs/design.md §4):
 
 * Image axes are NHWC; pixel coordinates are (x, y) = (column, row).
 * "full-res" pixels are the original camera image (nuScenes: 1600x900). The network input is the

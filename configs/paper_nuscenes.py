@@ -10,6 +10,32 @@ CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BA
            'CAM_FRONT_LEFT')
 
 
+def track_config() -> ml_collections.ConfigDict:
+  """cfg.track, the tracker's settings (cftrack_jax/tracking.py): also the defaults that
+  tracking.TrackConfig.from_config gives any key a partial cfg.track leaves out."""
+  t = ml_collections.ConfigDict()
+  t.num_slots = 128                  # M
+  # Weights/coasting chosen on synthetic mini_train: cftrack study association
+  t.alpha = 1.0                      # px^-2
+  t.beta = 0.0                       # m^-2
+  t.delta = 16.0                     # (m/s)^-2
+  t.gate = 'area'                    # 'area' (CenterTrack) or 'radius'
+  t.radius = 0.0                     # px, with gate 'radius'
+  t.new_thresh = 0.3
+  t.track_thresh = 0.1
+  t.pre_thresh = 0.1
+  t.max_age = 2                      # frames an unmatched track coasts (0: it dies at once)
+  t.propagate = False                # True: move unmatched tracks with their velocity
+  t.matcher = 'greedy'               # 'greedy' or 'hungarian'
+  t.report_lost = False              # True: also report the coasting tracks
+  t.learned_weights = True           # a run trained with loss.association: use its alpha..delta
+  # 'camera': one tracker per (scene, camera) in its image (CenterTrack, CenterFusion);
+  # 'scene': one world-frame tracker per scene over all its cameras (scene_tracking.py).
+  t.mode = 'camera'
+  t.merge = 'center'                 # scene mode's cross-camera duplicate rule (world.py)
+  return t
+
+
 def get_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   # Top-level keys that scripts and the README rely on.
@@ -91,21 +117,7 @@ def get_config() -> ml_collections.ConfigDict:
   dc.velocity_mode = 'paper'         # 'paper' keeps the predicted direction; 'parity' = CF
   dc.amodal_origin = 'bbox'          # 'bbox' = CF (biased by reg); 'peak' = as trained (decode.py)
 
-  c.track = t = ml_collections.ConfigDict()
-  t.num_slots = 128                  # M
-  # Weights/coasting chosen on synthetic mini_train: python -m eval.studies.association --study
-  t.alpha = 1.0                      # px^-2
-  t.beta = 0.0                       # m^-2
-  t.delta = 16.0                     # (m/s)^-2
-  t.gate = 'area'                    # 'area' (CenterTrack) or 'radius'
-  t.radius = 0.0
-  t.new_thresh = 0.3
-  t.track_thresh = 0.1
-  t.pre_thresh = 0.1
-  t.max_age = 2
-  t.propagate = False                # True: move unmatched tracks with their velocity
-  t.matcher = 'greedy'               # 'greedy' or 'hungarian'
-  t.learned_weights = True           # a run trained with loss.association: use its alpha..delta
+  c.track = track_config()
 
   c.train = tr = ml_collections.ConfigDict()
   tr.epochs = 60

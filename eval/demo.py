@@ -65,17 +65,17 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   print(f'[demo] tracking {split} -> {results}')
   run_cfg = track_lib.run_config(str(work / 'train'), None, (), str(data), version)
   timing = track_lib.track(run_cfg, results, checkpoint=str(work / 'train'), split=split)
-  metrics = evaluate.evaluate(results, data, version, split, out_dir=results)
+  nusc = nuscenes_reader.load_nuscenes(version, data)
+  metrics = evaluate.evaluate(results, data, version, split, out_dir=results, nusc=nusc)
   print((results / 'summary.md').read_text())
 
   print('[demo] association ablation on the same network outputs')
-  table = ablation.ablation_from_results(results, data, version, split)
+  table = ablation.ablation_from_results(results, data, version, split, nusc=nusc)
   metrics['ablation'] = table
   (results / 'metrics.json').write_text(json.dumps(metrics, indent=1) + '\n')
   print(ablation.format_table(table))
 
   scene = json.loads((results / 'run.json').read_text())['scenes'][0]
-  nusc = nuscenes_reader.load_nuscenes(version, data)
   pictures = viz.render_scene(nusc, results / 'tracking_results.json', scene,
                               work / 'pictures', fmt='gif')
   out = dict(metrics=metrics, ablation=table, timing=timing,

@@ -8,23 +8,29 @@ submission format (written by `cftrack track`). Evaluation
    bare devkit assert;
 2. runs the devkit's own evaluators, TrackingEval (config tracking_nips_2019) and DetectionEval
    (detection_cvpr_2019), on one NuScenes instance;
-3. writes R/metrics.json (the layout of DESIGN.md; NaN, e.g. the AMOTA of a class without
+3. writes R/metrics.json (the layout of docs/design.md §11; NaN, e.g. the AMOTA of a class without
    ground truth, is written as null), R/summary.md (`eval.summary`), the devkit's plots in
    R/plots/{tracking,detection}/ and the devkit's own metrics_summary.json and
    metrics_details.json in R/devkit/{tracking,detection}/.
 
-Tracking is the slow part: TrackingEval.evaluate accumulates the seven classes one after the
-other, each sweeping 40 score thresholds through motmetrics. `evaluate_tracking` runs the same
-per-class `TrackingEvaluation.accumulate` in a process pool instead (each worker receives only
-its class's boxes) and then aggregates the per-class metric data exactly as the devkit's
-evaluate() does (`aggregate_tracking`), so the numbers equal the sequential devkit run's;
-`processes=1` is the devkit's sequential path itself.
+`evaluate_tracking` is the one way tracking is scored here (`cftrack eval`, the demo, the
+association ablation and study of eval/studies/): TrackingEval's own steps on a results file
+or a results dict in memory, with the ground truth optionally cut to the (sample, instance)
+pairs a tracker was given and optionally built once for many runs of one split
+(`tracking_ground_truth`). Tracking is the slow part: TrackingEval.evaluate accumulates the
+seven classes one after the other, each sweeping 40 score thresholds through motmetrics.
+`evaluate_tracking` can run the same per-class `TrackingEvaluation.accumulate` in a process
+pool instead (each worker receives only its class's boxes) and then aggregates the per-class
+metric data exactly as the devkit's evaluate() does (`aggregate_tracking`), so the numbers
+equal the sequential devkit run's; `processes=1` is the devkit's sequential evaluate() itself.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
+import io
 import json
 import math
 import multiprocessing
@@ -33,21 +39,26 @@ import pathlib
 import sys
 import time
 from concurrent import futures
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
-from unittest import mock
 
 import numpy as np
+import sklearn
 from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.common.loaders import (
+    add_center_dist, filter_eval_boxes, get_samples_of_custom_split, load_gt,
+    load_gt_of_sample_tokens)
 from nuscenes.eval.detection.data_classes import DetectionMetricDataList, DetectionMetrics
 from nuscenes.eval.detection.evaluate import DetectionEval
-from nuscenes.eval.tracking import evaluate as tracking_evaluate
 from nuscenes.eval.tracking.algo import TrackingEvaluation
 from nuscenes.eval.tracking.constants import AVG_METRIC_MAP, MOT_METRIC_MAP
 from nuscenes.eval.tracking.data_classes import (
-    TrackingConfig, TrackingMetricData, TrackingMetricDataList, TrackingMetrics)
+    TrackingBox, TrackingConfig, TrackingMetricData, TrackingMetricDataList, TrackingMetrics)
 from nuscenes.eval.tracking.evaluate import TrackingEval
+from nuscenes.eval.tracking.loaders import create_tracks
 from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.splits import is_predefined_split
 
 from cftrack_jax.data import nuscenes_reader
 from eval import summary as summary_lib
@@ -62,8 +73,8 @@ TRACKING_KEYS = ('amota', 'amotp', 'mota', 'motp', 'motar', 'recall', 'ids', 'fr
 TP_KEYS = {'mate': 'trans_err', 'mase': 'scale_err', 'maoe': 'orient_err', 'mave': 'vel_err',
            'maae': 'attr_err'}
 
-__all__ = ['ResultsError', 'aggregate_tracking', 'evaluate', 'evaluate_detection',
-           'evaluate_tracking', 'run']
+__all__ = ['ResultsError', 'TrackingGroundTruth', 'aggregate_tracking', 'evaluate',
+           'evaluate_detection', 'evaluate_tracking', 'run', 'tracking_ground_truth']
 
 
 # ----------------------------------------------------------------------------- entry points
@@ -147,39 +158,209 @@ def evaluate(results_dir: str | os.PathLike, dataroot: str | os.PathLike, versio
 
 
 # ----------------------------------------------------------------------------- tracking
-def evaluate_tracking(result_path: str | os.PathLike, nusc: NuScenes, split: str,
-                      out_dir: str | os.PathLike, processes: int | None = None,
-                      render: bool = True, verbose: bool = False,
-                      config: TrackingConfig | None = None,
-                      start_method: str | None = None,
-                      ) -> tuple[TrackingMetrics, TrackingMetricDataList]:
-  """The devkit's TrackingEval on `result_path`, its classes accumulated in `processes`.
+@dataclasses.dataclass(frozen=True)
+class TrackingGroundTruth:
+  """The devkit's ground-truth tracks of one split, built once (`tracking_ground_truth`).
 
-  Writes out_dir/devkit/tracking/metrics_{summary,details}.json and, with `render`, the
-  devkit's curves into out_dir/plots/tracking/. `start_method` overrides the pool's
-  multiprocessing start method (default: `pool_start_method()`).
-  Returns the devkit's (TrackingMetrics, TrackingMetricDataList).
+  Building them (load_gt, add_center_dist, filter_eval_boxes, create_tracks with its
+  interpolation) costs as much as scoring a run on a small split, so a caller that scores many
+  runs of one split (eval/studies/) passes them to each `evaluate_tracking(gt=...)`.
+
+  version, dataroot: the NuScenes they were built from; split: the devkit's eval_set;
+  sample_tokens: the split's samples in the devkit's order (every one must be in the results);
+  tracks: TrackingEval's tracks_gt, {scene_token: {timestamp: [TrackingBox]}}; predefined:
+  whether the split is one of the devkit's (else a custom split of splits.json); restricted:
+  whether `restrict` cut the boxes.
+  """
+  version: str
+  dataroot: str
+  split: str
+  sample_tokens: tuple[str, ...]
+  tracks: dict
+  predefined: bool
+  restricted: bool
+
+
+def tracking_ground_truth(nusc: NuScenes, split: str,
+                          restrict: Collection[tuple[str, str]] | None = None,
+                          config: TrackingConfig | None = None,
+                          verbose: bool = False) -> TrackingGroundTruth:
+  """TrackingEval's ground truth of `split`, by the devkit's own steps.
+
+  Args:
+    restrict: (sample_token, instance_token) pairs: only these boxes are kept, after the
+      devkit's filter_eval_boxes and before create_tracks, so that the devkit's interpolation
+      over gaps sees the ground truth that a tracker was given (eval/studies/association.py
+      feeds one camera's view of 360-degree annotations). None: every box.
+    config: the tracking config (default tracking_nips_2019); its class_range filters the boxes.
   """
   cfg = config or config_factory(TRACKING_CONFIG)
-  devkit_dir, plot_dir = _output_dirs(out_dir, 'tracking')
-  with _hand_over(nusc):
-    ev = TrackingEval(cfg, str(result_path), split, str(devkit_dir), nusc.version,
-                      nusc.dataroot, verbose=verbose)
+  predefined = is_predefined_split(split)
+  with _quiet(verbose):
+    if predefined:
+      boxes = load_gt(nusc, split, TrackingBox, verbose=verbose)
+    else:
+      boxes = load_gt_of_sample_tokens(nusc, get_samples_of_custom_split(split, nusc),
+                                       TrackingBox, verbose=verbose)
+    boxes = filter_eval_boxes(nusc, add_center_dist(nusc, boxes), cfg.class_range,
+                              verbose=verbose)
+    if restrict is not None:
+      keep = frozenset(restrict)
+      kept = EvalBoxes()
+      for token in boxes.sample_tokens:
+        kept.add_boxes(token, [b for b in boxes[token] if (token, b.tracking_id) in keep])
+      boxes = kept
+    tracks = create_tracks(boxes, nusc, split, gt=True)
+  return TrackingGroundTruth(nusc.version, os.path.abspath(nusc.dataroot), split,
+                             tuple(boxes.sample_tokens), tracks, predefined,
+                             restrict is not None)
+
+
+def evaluate_tracking(results: str | os.PathLike | Mapping[str, Any], nusc: NuScenes,
+                      split: str, out_dir: str | os.PathLike | None = None,
+                      processes: int | None = None, render: bool = False,
+                      verbose: bool = False, config: TrackingConfig | None = None,
+                      start_method: str | None = None, *,
+                      restrict: Collection[tuple[str, str]] | None = None,
+                      gt: TrackingGroundTruth | None = None,
+                      ) -> tuple[TrackingMetrics, TrackingMetricDataList]:
+  """The devkit's TrackingEval of tracking results on `split`: the one way tracking is scored.
+
+  TrackingEval's steps on the pieces it would build from files: the predictions as its
+  load_prediction reads them (from `results`, a results file or the results dict itself, no
+  JSON round trip), add_center_dist, filter_eval_boxes and create_tracks on them, the ground
+  truth of `tracking_ground_truth`, then its evaluate() (processes <= 1) or the same per-class
+  accumulation in a process pool (`accumulate_tracking`, `aggregate_tracking`): the numbers
+  are the devkit's sequential TrackingEval's either way.
+
+  Args:
+    results: path of a tracking_results.json, or its content {'meta': ..., 'results': ...}.
+    nusc: the NuScenes of the split. split: the devkit's eval_set (or a custom split).
+    out_dir: where the devkit's metrics_{summary,details}.json go (out_dir/devkit/tracking/)
+      and, with `render`, its curves (out_dir/plots/tracking/); None: nothing is written.
+    processes: worker processes for the seven classes; None = one per class up to the CPU
+      count on splits of PARALLEL_MIN_SCENES scenes or more, else 1; 1 = TrackingEval.evaluate.
+    config: the tracking config (default tracking_nips_2019).
+    start_method: the pool's multiprocessing start method (default `pool_start_method()`).
+    restrict: (sample_token, instance_token) pairs the ground truth is cut to (see
+      `tracking_ground_truth`).
+    gt: the split's ground truth, built once by `tracking_ground_truth` (restricted or not);
+      excludes `restrict`.
+  Returns:
+    The devkit's (TrackingMetrics, TrackingMetricDataList).
+  Raises:
+    ResultsError: results without 'results', with too many boxes in a sample, or whose
+      samples are not the split's (the devkit's asserts, as errors).
+  """
+  cfg = config or config_factory(TRACKING_CONFIG)
+  if render and out_dir is None:
+    raise ValueError('evaluate_tracking: render needs an out_dir for the plots')
+  if gt is None:
+    gt = tracking_ground_truth(nusc, split, restrict, cfg, verbose)
+  elif restrict is not None:
+    raise ValueError('evaluate_tracking: give restrict or gt, not both (gt holds its own '
+                     'restriction: tracking_ground_truth(restrict=...))')
+  elif (gt.version, gt.dataroot, gt.split) != (nusc.version, os.path.abspath(nusc.dataroot),
+                                               split):
+    raise ValueError(f'evaluate_tracking: the ground truth given is {gt.split} of {gt.version} '
+                     f'at {gt.dataroot}, not {split} of {nusc.version} at {nusc.dataroot}')
+  with _quiet(verbose):
+    pred, meta = _prediction_boxes(results, cfg, gt)
+    pred = filter_eval_boxes(nusc, add_center_dist(nusc, pred), cfg.class_range,
+                             verbose=verbose)
+    tracks_pred = create_tracks(pred, nusc, split, gt=False)
+  devkit_dir, plot_dir = (None, None) if out_dir is None else _output_dirs(out_dir, 'tracking')
+  ev = _DevkitTrackingEval(cfg, gt, tracks_pred, meta, devkit_dir, plot_dir, verbose)
   if processes is None:  # processes pay off on large splits only (start-up costs ~1 s each)
-    small = len(ev.tracks_gt) < PARALLEL_MIN_SCENES  # tracks_gt: {scene: ...}
+    small = len(gt.tracks) < PARALLEL_MIN_SCENES  # tracks: {scene: ...}
     processes = 1 if small else min(len(cfg.class_names), os.cpu_count() or 1)
   if processes <= 1:
-    metrics, md_list = ev.evaluate()
+    with _fast_distances():
+      metrics, md_list = ev.evaluate()
   else:
     start = time.time()
-    md_list = accumulate_tracking(cfg, ev.tracks_gt, ev.tracks_pred, processes, start_method)
+    md_list = accumulate_tracking(cfg, gt.tracks, tracks_pred, processes, start_method)
     metrics = aggregate_tracking(cfg, md_list)
     metrics.add_runtime(time.time() - start)
-  _write_devkit_outputs(devkit_dir, metrics.serialize(), ev.meta, md_list)
+  if devkit_dir is not None:
+    _write_devkit_outputs(devkit_dir, metrics.serialize(), meta, md_list)
   if render:
-    ev.plot_dir = str(plot_dir)
     ev.render(md_list)
   return metrics, md_list
+
+
+class _DevkitTrackingEval(TrackingEval):
+  """TrackingEval on tracks built by `evaluate_tracking`: the devkit's evaluate() and render()
+  as they are; its __init__, which reads the results file and the ground truth itself (and
+  loads its own NuScenes), replaced by the attributes those two methods read."""
+
+  def __init__(self, cfg: TrackingConfig, gt: TrackingGroundTruth, tracks_pred: dict,
+               meta: dict, output_dir: pathlib.Path | None, plot_dir: pathlib.Path | None,
+               verbose: bool):  # pylint: disable=super-init-not-called
+    self.cfg = cfg
+    self.eval_set = gt.split
+    self.meta = meta
+    self.output_dir = None if output_dir is None else str(output_dir)
+    self.plot_dir = None if plot_dir is None else str(plot_dir)
+    self.verbose = verbose
+    self.render_classes = None
+    self.sample_tokens = list(gt.sample_tokens)
+    self.tracks_gt = gt.tracks
+    self.tracks_pred = tracks_pred
+
+
+def _prediction_boxes(results: str | os.PathLike | Mapping[str, Any], cfg: TrackingConfig,
+                      gt: TrackingGroundTruth) -> tuple[EvalBoxes, dict]:
+  """(EvalBoxes of TrackingBox, meta) of `results` as the devkit's loader makes them.
+
+  load_prediction on a predefined split, load_prediction_of_sample_tokens (the split's
+  samples only) on a custom one; then TrackingEval's check that the samples are the split's.
+  """
+  source = 'the results dict'
+  if not isinstance(results, Mapping):
+    source = str(results)
+    with open(results) as f:
+      results = json.load(f)
+  if not isinstance(results.get('results'), Mapping) or 'meta' not in results:
+    raise ResultsError(f"{source}: no 'results' dict and 'meta' (the nuScenes submission "
+                       'format)')
+  boxes = results['results']
+  if not gt.predefined:
+    missing = [t for t in gt.sample_tokens if t not in boxes]
+    if missing:
+      raise ResultsError(f'{source}: {len(missing)} samples of split {gt.split} missing, e.g. '
+                         f'{missing[0]}')
+    boxes = {t: boxes[t] for t in gt.sample_tokens}
+  pred = EvalBoxes.deserialize(boxes, TrackingBox)
+  crowded = [t for t in pred.sample_tokens if len(pred[t]) > cfg.max_boxes_per_sample]
+  if crowded:
+    raise ResultsError(f'{source}: {len(crowded)} samples hold more than '
+                       f'{cfg.max_boxes_per_sample} boxes, e.g. {crowded[0]}')
+  if set(pred.sample_tokens) != set(gt.sample_tokens):
+    raise ResultsError(f"{source}: its samples are not split {gt.split}'s ("
+                       f'{len(set(gt.sample_tokens) - set(pred.sample_tokens))} missing, '
+                       f'{len(set(pred.sample_tokens) - set(gt.sample_tokens))} foreign)')
+  return pred, results['meta']
+
+
+def _quiet(verbose: bool) -> contextlib.AbstractContextManager:
+  """Silences the devkit's prints and progress bars unless `verbose`."""
+  if verbose:
+    return contextlib.nullcontext()
+  stack = contextlib.ExitStack()
+  stack.enter_context(contextlib.redirect_stdout(io.StringIO()))
+  stack.enter_context(contextlib.redirect_stderr(io.StringIO()))
+  return stack
+
+
+def _fast_distances() -> contextlib.AbstractContextManager:
+  """sklearn without its argument validation while the devkit accumulates.
+
+  TrackingEvaluation calls sklearn's euclidean_distances once per frame and score threshold;
+  its inputs are finite float arrays (the results are validated, or made by our export), so
+  skipping the checks changes no number, only time.
+  """
+  return sklearn.config_context(skip_parameter_validation=True, assume_finite=True)
 
 
 def accumulate_tracking(cfg: TrackingConfig, tracks_gt, tracks_pred, processes: int,
@@ -252,9 +433,11 @@ def pool_start_method() -> str:
 def _accumulate_class(cfg_dict: dict, name: str, tracks_gt, tracks_pred) -> TrackingMetricData:
   """One pool task: the devkit's TrackingEvaluation of one class (as TrackingEval builds it)."""
   cfg = TrackingConfig.deserialize(cfg_dict)  # also sets TrackingMetricData.nelem in a new process
-  return TrackingEvaluation(tracks_gt, tracks_pred, name, cfg.dist_fcn_callable, cfg.dist_th_tp,
-                            cfg.min_recall, num_thresholds=TrackingMetricData.nelem,
-                            metric_worst=cfg.metric_worst, verbose=False).accumulate()
+  with _fast_distances():
+    return TrackingEvaluation(tracks_gt, tracks_pred, name, cfg.dist_fcn_callable,
+                              cfg.dist_th_tp, cfg.min_recall,
+                              num_thresholds=TrackingMetricData.nelem,
+                              metric_worst=cfg.metric_worst, verbose=False).accumulate()
 
 
 def _of_class(tracks, name: str) -> dict:
@@ -270,25 +453,6 @@ def _of_class(tracks, name: str) -> dict:
 
 def _count(tracks) -> int:
   return sum(len(boxes) for frames in tracks.values() for boxes in frames.values())
-
-
-@contextlib.contextmanager
-def _hand_over(nusc: NuScenes) -> Iterator[None]:
-  """Makes TrackingEval use `nusc` instead of loading the tables once more.
-
-  DetectionEval takes a NuScenes; TrackingEval builds its own from (version, dataroot), which
-  on v1.0-trainval costs tens of seconds and gigabytes. The stand-in checks it is asked for the
-  same release.
-  """
-  def loaded(version: str, dataroot: str, verbose: bool = False) -> NuScenes:
-    del verbose
-    if version != nusc.version or os.path.abspath(dataroot) != os.path.abspath(nusc.dataroot):
-      raise ValueError(f'TrackingEval asked for {version} at {dataroot}, not the loaded '
-                       f'{nusc.version} at {nusc.dataroot}')
-    return nusc
-
-  with mock.patch.object(tracking_evaluate, 'NuScenes', loaded):
-    yield
 
 
 # ----------------------------------------------------------------------------- detection
@@ -309,7 +473,7 @@ def evaluate_detection(result_path: str | os.PathLike, nusc: NuScenes, split: st
 
 # ----------------------------------------------------------------------------- metrics.json
 def tracking_section(metrics: TrackingMetrics) -> dict[str, Any]:
-  """metrics.json's "tracking": the overall metrics of DESIGN.md and the per-class AMOTA."""
+  """metrics.json's "tracking": the overall metrics of docs/design.md §11 and the per-class AMOTA."""
   section = {k: metrics.compute_metric(k) for k in TRACKING_KEYS}
   for k in ('ids', 'frag'):  # sums of event counts
     if math.isfinite(section[k]):

@@ -44,6 +44,7 @@ from cftrack_jax import export
 from cftrack_jax import file_detections
 from cftrack_jax import gt_detections
 from cftrack_jax import inference
+from cftrack_jax import scene_tracking
 from cftrack_jax import tracking
 from cftrack_jax import types
 from cftrack_jax.data import cache
@@ -52,6 +53,9 @@ from cftrack_jax.data import pipeline
 from cftrack_jax.model import fusion
 from train import checkpoint as ckpt_lib
 from train import config_util
+
+
+MODES = ('camera', 'scene')
 
 
 class TrackError(ValueError):
@@ -152,46 +156,75 @@ def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
   for seq, seq_rows in zip(seqs, rows):
     boxes = [b for b, _ in seq_rows]
     boxes += [empty] * (seq.frames.valid.shape[0] - len(boxes))
-    out.append(dataclasses.replace(seq, boxes=jax.tree.map(lambda *a: np.stack(a), *boxes)))
+    out.append(dataclasses.replace(seq, boxes=_stack(boxes)))
   return out
 
 
-def gt_extra(seq: pipeline.SequenceData, index_base: int, lookback: int = 3
-             ) -> gt_detections.GTInput:
-  """The gt detector's per-frame inputs [T,...] of one sequence (its `evaluated` boxes).
+def gt_extras(group: list[pipeline.SequenceData], index_base: int, lookback: int = 3,
+              scene_mode: bool = False) -> list[gt_detections.GTInput]:
+  """The gt detector's per-frame inputs [T,...] of each camera of one scene (its `evaluated`
+  boxes); camera c's noise indices start at index_base + c * T.
 
   lookback: how many frames back an object's last sighting is looked for (the tracker's
-  max_age + 1: a track that coasts max_age frames is met again where it was last seen).
+  max_age + 1: a track that coasts max_age frames is met again where it was last seen);
+  scene_mode: the sighting by any camera of the scene (gt_detections.scene_last_seen), else by
+  the same camera (gt_detections.last_seen).
   """
-  boxes = gt_detections.evaluated(seq.boxes)
-  t = seq.frames.valid.shape[0]
-  frames = [jax.tree.map(lambda x, f=f: np.asarray(x[f]), boxes) for f in range(t)]
-  seen = gt_detections.last_seen(frames, lookback)
-  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
-  return gt_detections.GTInput(boxes=boxes, pre_boxes=stack(seen),
-                               index=np.arange(index_base, index_base + t, dtype=np.int32))
+  t = group[0].frames.valid.shape[0]
+  boxes = [gt_detections.evaluated(seq.boxes) for seq in group]
+  frames = [[jax.tree.map(lambda x, f=f: np.asarray(x[f]), b) for f in range(t)] for b in boxes]
+  if scene_mode:
+    poses = np.stack([np.asarray(s.frames.ego_to_global, np.float64)
+                      @ np.asarray(s.frames.cam_to_ego, np.float64) for s in group])
+    seen = gt_detections.scene_last_seen(frames, poses,
+                                         np.stack([s.frames.calib[0] for s in group]), lookback)
+  else:
+    seen = [gt_detections.last_seen(f, lookback) for f in frames]
+  return [gt_detections.GTInput(
+      boxes=b, pre_boxes=_stack(p),
+      index=np.arange(index_base + c * t, index_base + (c + 1) * t, dtype=np.int32))
+          for c, (b, p) in enumerate(zip(boxes, seen))]
+
+
+def _stack(items):
+  """Pytrees with NumPy leaves -> one pytree with a new leading axis."""
+  return jax.tree.map(lambda *a: np.stack(a), *items)
+
+
+def split_batches(groups, scenes_per_batch: int) -> list[tuple[int, list]]:
+  """(first, scene groups) of each scene batch: scenes_per_batch groups each (clamped to
+  1..len(groups)), first = the index of its first group in the split; the last may hold fewer
+  (padded with invalid copies by `padded`)."""
+  spb = max(1, min(scenes_per_batch, len(groups)))
+  return [(start, groups[start:start + spb]) for start in range(0, len(groups), spb)]
+
+
+def padded(chunk: list, size: int) -> list:
+  """chunk + copies of its last group up to `size` (the padding scenes of a batch)."""
+  return chunk + [chunk[-1]] * (size - len(chunk))
 
 
 def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3,
-                first: int = 0) -> tracking.Scene:
+                first: int = 0, scene_mode: bool = False) -> tracking.Scene:
   """tracking.Scene with leaves [S,C,T,...] of up to pad_to scenes (invalid copies pad it).
 
   first: the index of groups[0] in the split, so that every (scene, camera, frame) of a split
-  keys its own ground-truth noise draws (all batches of a split share T).
+  keys its own ground-truth noise draws (all batches of a split share T); scene_mode: the
+  ground truth's last sightings for scene mode (gt_extras).
   """
   rows = []
-  for g_idx, group in enumerate(groups + [groups[-1]] * (pad_to - len(groups))):
-    pad = g_idx >= len(groups)
+  for g_idx, group in enumerate(padded(groups, pad_to)):
+    t = group[0].frames.valid.shape[0]
+    extras = (gt_extras(group, (first + g_idx) * len(group) * t, lookback, scene_mode)
+              if with_gt else [None] * len(group))
     cams = []
-    for c, seq in enumerate(group):
+    for c, (seq, extra) in enumerate(zip(group, extras)):
+      pad = g_idx >= len(groups)
       frames = seq.frames.replace(valid=np.zeros_like(seq.frames.valid)) if pad else seq.frames
-      t = frames.valid.shape[0]
-      index_base = ((first + g_idx) * len(group) + c) * t
-      extra = gt_extra(seq, index_base, lookback) if with_gt else None
       cams.append(tracking.Scene(frames=frames, extra=extra,
                                  id_base=tracking.camera_id_base(c)))
-    rows.append(jax.tree.map(lambda *a: np.stack(a), *cams))
-  return jax.tree.map(lambda *a: np.stack(a), *rows)
+    rows.append(_stack(cams))
+  return _stack(rows)
 
 
 # ----------------------------------------------------------------------------- tracking
@@ -204,6 +237,15 @@ def load_split(cfg, split: str, source=None) -> list[pipeline.SequenceData]:
   return seqs
 
 
+def track_mode(cfg) -> str:
+  """cfg.track.mode: 'camera' (one tracker per (scene, camera), CenterTrack's) or 'scene' (one
+  world-frame tracker per scene over all its cameras, cftrack_jax/scene_tracking.py)."""
+  mode = str(cfg.track.get('mode', 'camera'))
+  if mode not in MODES:
+    raise TrackError(f'cfg.track.mode must be one of {MODES}, got {mode!r}')
+  return mode
+
+
 def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bool = False,
                 extras=None, track_cfg=None):
   """Runs the tracker over all sequences, `scenes_per_batch` scenes per jitted call.
@@ -213,47 +255,49 @@ def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bo
       recorded Detections to replay); with_gt: build the ground-truth detector's inputs.
     track_cfg: a tracking.TrackConfig (default: from cfg.track).
   Returns:
-    ([(scene groups, FrameOutput [S,C,T,M], Detections [S,C,T,K])], {'compile_s', 'track_s'}).
+    ([(scene groups, outputs, Detections [S,C,T,K])], {'compile_s', 'track_s'}); outputs:
+    tracking.FrameOutput [S,C,T,M] in camera mode, scene_tracking.WorldOutput [S,T,M] in scene
+    mode (cfg.track.mode).
   """
   groups = group_scenes(seqs, tuple(cfg.data.cameras))
   track_cfg = track_cfg or tracking.TrackConfig.from_config(cfg.track)
-  scenes_per_batch = max(1, min(scenes_per_batch, len(groups)))
+  batches = split_batches(groups, scenes_per_batch)
   results, compile_s, run_s = [], 0.0, 0.0
   compiled = None
-  for b, start in enumerate(range(0, len(groups), scenes_per_batch)):
-    chunk = groups[start:start + scenes_per_batch]
-    scenes = scene_batch(chunk, with_gt, scenes_per_batch, lookback=track_cfg.max_age + 1,
-                         first=start)
+  mode = track_mode(cfg)
+  if mode == 'scene':
+    tracker = scene_tracking.track_scenes_jit
+    static = dict(merge_rule=str(cfg.track.get('merge', 'center')))
+  else:
+    tracker, static = tracking.track_scenes_jit, {}
+  for b, (start, chunk) in enumerate(batches):
+    scenes = scene_batch(chunk, with_gt, len(batches[0][1]), lookback=track_cfg.max_age + 1,
+                         first=start, scene_mode=mode == 'scene')
     if extras is not None:
       scenes = scenes.replace(extra=extras[b])
     t0 = time.perf_counter()
     if compiled is None:  # one compilation for the whole split (all batches share one shape)
-      compiled = tracking.track_scenes_jit.lower(
-          detect_fn, params, scenes, track_cfg, return_detections=True).compile()
+      compiled = tracker.lower(detect_fn, params, scenes, track_cfg, return_detections=True,
+                               **static).compile()
       compile_s = time.perf_counter() - t0
       t0 = time.perf_counter()
     _, (out, dets) = compiled(params, scenes, track_cfg)
     out, dets = jax.device_get((out, dets))
+    if mode == 'scene':   # Detections [S,T,C,K] -> [S,C,T,K], as camera mode records them
+      dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), dets)
     run_s += time.perf_counter() - t0
     results.append((chunk, out, dets))
   return results, dict(compile_s=compile_s, track_s=run_s)
 
 
 def file_extras(results: dict, seqs, cfg, scenes_per_batch: int) -> list[types.Detections]:
-  """Per scene batch (as track_split groups them), a detections file's Detections [S,C,T,K]."""
-  groups = group_scenes(seqs, tuple(cfg.data.cameras))
-  spb = max(1, min(scenes_per_batch, len(groups)))
+  """Per scene batch (as track_split makes them), a detections file's Detections [S,C,T,K]."""
+  batches = split_batches(group_scenes(seqs, tuple(cfg.data.cameras)), scenes_per_batch)
   image_wh = (cfg.data.image_w, cfg.data.image_h)
-  batches = []
-  for start in range(0, len(groups), spb):
-    chunk = groups[start:start + spb]
-    chunk = chunk + [chunk[-1]] * (spb - len(chunk))
-    rows = [[file_detections.sequence_detections(results, seq.frames, seq.sample_tokens,
-                                                 image_wh, int(cfg.decode.K)) for seq in group]
-            for group in chunk]
-    batches.append(jax.tree.map(lambda *a: np.stack(a), *[
-        jax.tree.map(lambda *c: np.stack(c), *row) for row in rows]))
-  return batches
+  one = lambda seq: file_detections.sequence_detections(
+      results, seq.frames, seq.sample_tokens, image_wh, int(cfg.decode.K))
+  return [_stack([_stack([one(seq) for seq in group])
+                  for group in padded(chunk, len(batches[0][1]))]) for _, chunk in batches]
 
 
 def network_share(cfg, variables, seqs, reps: int = 1) -> dict:
@@ -304,25 +348,56 @@ def load_detections(path) -> list[types.Detections]:
   return [types.Detections(**by_batch[b]) for b in sorted(by_batch)]
 
 
+def results_dicts(results, seqs, kinds=('tracking', 'detection')) -> dict[str, dict]:
+  """{kind: the nuScenes results dict} of a tracked split (track_split's results), in memory:
+  'tracking' the tracks, 'detection' every frame's detections; every sample of the split is
+  present (export.results_dict)."""
+  all_tokens = dict.fromkeys(tok for s in seqs for tok in s.sample_tokens)
+  per_kind = {k: [] for k in kinds}
+  padded_tokens = lambda seq: seq.sample_tokens + [None] * (seq.frames.valid.shape[0]
+                                                            - seq.num_frames)
+  for groups, out, dets in results:
+    world = isinstance(out, scene_tracking.WorldOutput)
+    for s, group in enumerate(groups):
+      if world and 'tracking' in kinds:   # one box per object and sample, global already
+        per_kind['tracking'].append(export.world_sequence_boxes(
+            jax.tree.map(lambda x, s=s: x[s], out), padded_tokens(group[0]), 'tracking'))
+      for c, seq in enumerate(group):
+        pick = lambda x, s=s, c=c: x[s, c]
+        sources = {'detection': _as_frame_output(jax.tree.map(pick, dets))}
+        if not world:
+          sources['tracking'] = jax.tree.map(pick, out)
+        for kind in set(kinds) & set(sources):
+          per_kind[kind].append(export.sequence_boxes(
+              sources[kind], seq.frames.cam_to_ego, seq.frames.ego_to_global,
+              padded_tokens(seq), kind))
+  return {kind: export.results_dict(per_kind[kind], all_tokens, kind) for kind in kinds}
+
+
 def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> None:
   """Exports the tracked split: R/tracking_results.json (the tracks) and
   R/detection_results.json (every frame's detections), every sample of the split present."""
-  all_tokens = dict.fromkeys(tok for s in seqs for tok in s.sample_tokens)
-  per_kind = {k: [] for k in kinds}
-  for groups, out, dets in results:
-    for s, group in enumerate(groups):
-      for c, seq in enumerate(group):
-        pick = lambda x, s=s, c=c: x[s, c]
-        tokens = seq.sample_tokens + [None] * (seq.frames.valid.shape[0] - seq.num_frames)
-        f = seq.frames
-        sources = {'tracking': jax.tree.map(pick, out),
-                   'detection': _as_frame_output(jax.tree.map(pick, dets))}
-        for kind in kinds:
-          per_kind[kind].append(export.sequence_boxes(
-              sources[kind], f.cam_to_ego, f.ego_to_global, tokens, kind))
-  for kind in kinds:
-    export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json',
-                         export.results_dict(per_kind[kind], all_tokens, kind))
+  for kind, content in results_dicts(results, seqs, kinds).items():
+    export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json', content)
+
+
+def detector(cfg, seqs, checkpoint: str | None, detections: str | None, noise: str,
+             scenes_per_batch: int):
+  """(cfg, detect_fn, detector_params, extras) of the detections source of `cftrack track`.
+
+  detector_params is detect_fn's first argument: the network's variables (--checkpoint; cfg
+  then carries the run's learned association weights), a gt_detections.Noise (--detections
+  gt), or None (a detections file, whose Detections per scene batch are the extras).
+  """
+  if checkpoint:
+    cfg, variables = use_learned_weights(cfg, load_variables(checkpoint))
+    return cfg, inference.make_detect_fn(cfg), variables, None
+  if detections == 'gt':
+    return cfg, gt_detections.detect, gt_detections.Noise.parse(noise), None
+  tokens = [t for s in seqs for t in s.sample_tokens]
+  results = file_detections.check_tokens(file_detections.load_results(detections), tokens,
+                                         detections)
+  return cfg, file_detections.replay, None, file_extras(results, seqs, cfg, scenes_per_batch)
 
 
 def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = None,
@@ -342,19 +417,9 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   if detections == 'gt':
     seqs = annotated_boxes(cfg, seqs, nusc)
   load_s = time.perf_counter() - t0
-  extras = None
-  if checkpoint:
-    cfg, variables = use_learned_weights(cfg, load_variables(checkpoint))
-    detect_fn = inference.make_detect_fn(cfg)
-  elif detections == 'gt':
-    variables = gt_detections.Noise.parse(noise)
-    detect_fn = gt_detections.detect
-  else:  # a nuScenes detection results file
-    variables, detect_fn = None, file_detections.replay
-    extras = file_extras(file_detections.check_tokens(
-        file_detections.load_results(detections), [t for s in seqs for t in s.sample_tokens],
-        detections), seqs, cfg, scenes_per_batch)
-  results, timing = track_split(cfg, seqs, detect_fn, variables, scenes_per_batch,
+  cfg, detect_fn, detector_params, extras = detector(cfg, seqs, checkpoint, detections, noise,
+                                                     scenes_per_batch)
+  results, timing = track_split(cfg, seqs, detect_fn, detector_params, scenes_per_batch,
                                 with_gt=detections == 'gt', extras=extras)
   t0 = time.perf_counter()
   out_dir.mkdir(parents=True, exist_ok=True)   # only now: a run that fails leaves nothing
@@ -369,11 +434,11 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   per_frame = lambda sec: sec / max(num_frames, 1) * 1e3
   timing = dict(
       frames=num_frames, sequences=len(seqs),
-      padded_frames=sum(int(np.prod(o.valid.shape[:3])) for _, o, _ in results),
+      padded_frames=sum(int(np.prod(d.valid.shape[:3])) for _, _, d in results),
       compile_s=timing['compile_s'], track_ms_per_frame=per_frame(timing['track_s']),
       host_io_ms_per_frame=per_frame(io_s), device=str(jax.devices()[0]))
   if checkpoint:
-    timing.update(network_share(cfg, variables, seqs))
+    timing.update(network_share(cfg, detector_params, seqs))
     timing['association_ms_per_frame'] = max(
         timing['track_ms_per_frame'] - timing['network_ms_per_frame'], 0.0)
   else:

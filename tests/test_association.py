@@ -1,4 +1,4 @@
-"""Association against CenterTrack's Tracker.step gating + greedy_assignment (reference §7.2).
+"""Association against CenterTrack's Tracker.step gating + greedy_assignment (docs/reference.md §7.2).
 
 The NumPy reference (eval/bench/reference.py) is written from the reference text, not from CenterTrack's code:
 squared distance between (ct + tracking) and the track ct, gated by both box areas and the class,

@@ -3,7 +3,8 @@
 The reference results are the ground truth itself, built here straight from the devkit's
 sample_annotation records (global boxes, instance tokens as ids, nusc.box_velocity, the devkit's
 class and attribute maps): the devkit must score them perfectly. The devkit's sequential
-TrackingEval.evaluate is the reference for the parallel per-class evaluation. Evaluator runs are
+TrackingEval on a results file is the reference for `evaluate_tracking` with each of its options
+(in-memory results, restricted ground truth, ground truth built once, the process pool). Evaluator runs are
 shared through module fixtures; plots (matplotlib, ~20 s) are only rendered in a slow test.
 """
 
@@ -16,9 +17,13 @@ import json
 import numpy as np
 import pytest
 from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt
 from nuscenes.eval.detection.constants import DETECTION_NAMES
 from nuscenes.eval.detection.utils import category_to_detection_name
+from nuscenes.eval.tracking.data_classes import TrackingBox
 from nuscenes.eval.tracking.evaluate import TrackingEval
+from nuscenes.eval.tracking.loaders import create_tracks
 from nuscenes.eval.tracking.utils import category_to_tracking_name
 
 from eval import evaluate as ev_lib
@@ -220,6 +225,93 @@ def test_aggregate_tracking_matches_devkit(shuffled_sequential):
   _, (metrics, md) = shuffled_sequential
   again = ev_lib.aggregate_tracking(config_factory('tracking_nips_2019'), md)
   assert json.dumps(again.label_metrics) == json.dumps(metrics.label_metrics)
+
+
+# ----------------------------------------------------------------------------- one scorer, options
+@pytest.fixture(scope='module')
+def restriction(real_nusc, tokens):
+  """(sample, instance) pairs to cut the ground truth to: all but every other instance's on
+  every third sample, so that the devkit interpolates its tracks over the gaps."""
+  instances = sorted({ann['instance_token'] for token in tokens
+                      for ann in _annotations(real_nusc, token)})
+  gappy = set(instances[::2])
+  return {(token, ann['instance_token']) for k, token in enumerate(tokens)
+          for ann in _annotations(real_nusc, token)
+          if not (k % 3 == 1 and ann['instance_token'] in gappy)}
+
+
+@pytest.fixture(scope='module')
+def devkit_reference(shuffled_sequential, real_nusc, real_root, restriction):
+  """The devkit's own sequential TrackingEval on the shuffled-id file: as it is, and with its
+  ground truth rebuilt by its own steps and cut to `restriction` before create_tracks."""
+  folder, _ = shuffled_sequential
+  cfg = config_factory('tracking_nips_2019')
+  out = {}
+  for name in ('all', 'restricted'):
+    ev = TrackingEval(cfg, str(folder / 'tracking_results.json'), SPLIT,
+                      str(folder / f'devkit_{name}'), VERSION, str(real_root), verbose=False)
+    if name == 'restricted':
+      boxes = load_gt(real_nusc, SPLIT, TrackingBox, verbose=False)
+      boxes = filter_eval_boxes(real_nusc, add_center_dist(real_nusc, boxes), cfg.class_range)
+      kept = EvalBoxes()
+      for token in boxes.sample_tokens:
+        kept.add_boxes(token, [b for b in boxes[token]
+                               if (token, b.tracking_id) in restriction])
+      ev.tracks_gt = create_tracks(kept, real_nusc, SPLIT, gt=True)
+    out[name] = ev.evaluate()
+  return out
+
+
+@pytest.fixture(scope='module')
+def ground_truths(real_nusc, restriction):
+  """The split's ground truth built once, as it is and restricted (reused by every option)."""
+  return {'all': ev_lib.tracking_ground_truth(real_nusc, SPLIT),
+          'restricted': ev_lib.tracking_ground_truth(real_nusc, SPLIT, restriction)}
+
+
+@pytest.mark.parametrize('source,restricted,precomputed,processes', [
+    ('dict', False, False, 1),        # in memory
+    ('file', True, False, 1),         # restricted
+    ('file', False, True, 1),         # precomputed ground truth
+    ('dict', True, True, 1),          # the association study's call
+    ('dict', True, True, 2),          # ... with the process pool
+    ('file', False, False, 2),
+])
+def test_evaluate_tracking_options_give_the_devkit_numbers(
+    shuffled_sequential, devkit_reference, ground_truths, restriction, real_nusc, source,
+    restricted, precomputed, processes):
+  folder, _ = shuffled_sequential
+  path = folder / 'tracking_results.json'
+  results = json.loads(path.read_text()) if source == 'dict' else path
+  kind = 'restricted' if restricted else 'all'
+  kw = (dict(gt=ground_truths[kind]) if precomputed
+        else dict(restrict=restriction if restricted else None))
+  metrics, md = ev_lib.evaluate_tracking(results, real_nusc, SPLIT, processes=processes, **kw)
+  want_metrics, want_md = devkit_reference[kind]
+  for cls, per_metric in want_md.serialize().items():  # every threshold of every class
+    for name, values in per_metric.items():
+      np.testing.assert_array_equal(md[cls].get_metric(name), values, err_msg=f'{cls} {name}')
+  assert json.dumps(metrics.label_metrics) == json.dumps(want_metrics.label_metrics)
+
+
+def test_restriction_changes_the_score(devkit_reference, ground_truths):
+  amota = {k: m.compute_metric('amota') for k, (m, _) in devkit_reference.items()}
+  assert amota['restricted'] != amota['all']
+  assert ground_truths['restricted'].restricted and not ground_truths['all'].restricted
+
+
+def test_evaluate_tracking_refuses_mixed_options(gt, ground_truths, restriction, real_nusc,
+                                                  synth_nusc, tokens):
+  with pytest.raises(ValueError, match='restrict or gt'):
+    ev_lib.evaluate_tracking(gt[0], real_nusc, SPLIT, gt=ground_truths['all'],
+                             restrict=restriction)
+  with pytest.raises(ValueError, match='ground truth given'):
+    ev_lib.evaluate_tracking(gt[0], synth_nusc, SPLIT, gt=ground_truths['all'])
+  with pytest.raises(ValueError, match='render needs an out_dir'):
+    ev_lib.evaluate_tracking(gt[0], real_nusc, SPLIT, render=True, gt=ground_truths['all'])
+  partial = dict(gt[0], results={t: gt[0]['results'][t] for t in tokens[1:]})
+  with pytest.raises(ResultsError, match='1 missing'):
+    ev_lib.evaluate_tracking(partial, real_nusc, SPLIT, gt=ground_truths['all'])
 
 
 def test_pool_start_method_avoids_fork_after_jax():

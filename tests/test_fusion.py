@@ -1,6 +1,6 @@
-"""Frustum fusion against a per-object NumPy loop of the reference procedure (digest §3.1-3.4).
+"""Frustum fusion against a per-object NumPy loop of the reference procedure (docs/reference.md §3.1-3.4).
 
-The reference functions (eval/bench/reference.py) are written from the digest, object by object with
+The reference functions (eval/bench/reference.py) are written from docs/reference.md, object by object with
 NumPy slicing on CHW maps (negative slice starts included), and serve as the independent oracle
 for both `parity=True` (CenterFusion exactly) and `parity=False` (the paper's procedure). They are
 also the baseline of eval/bench/model.py.

@@ -11,8 +11,9 @@ and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for eve
   points to objects whose side alone is in view (a bus alongside, no corner in the image). The
   restriction is made before the devkit builds (and interpolates) its tracks. Everything the
   export writes is scored: a box the devkit does not evaluate would be a false positive.
-* The association ablation's path (eval/studies/association.py) on the real fixture, with the
-  devkit's ground truth restricted to the boxes fed.
+* The association study's path (eval/studies/association.py: `prepare`, `track_results`, in
+  memory) on the real fixture, scored by `evaluate.evaluate_tracking` with the devkit's ground
+  truth restricted to the boxes fed.
 """
 
 from __future__ import annotations
@@ -39,9 +40,10 @@ from cftrack_jax import geometry
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
 from cftrack_jax import types
-from eval.studies import association as ab
+from eval import evaluate as ev_lib
 from eval import track as track_lib
 from eval import validate
+from eval.studies import association as ab
 
 SPLIT = 'mini_val'
 CAMERAS = ('CAM_FRONT',)
@@ -124,7 +126,7 @@ def test_track_command_ground_truth_scores_perfectly(track_command):
     assert det['mean_ap'] == pytest.approx(1.0, abs=1e-6)
 
 
-# ----------------------------------------------------------------------------- the ablation's path
+# ----------------------------------------------------------------------------- the study's path
 
 
 @pytest.fixture(scope='module')
@@ -135,11 +137,11 @@ def tracked(real_nusc):
   return es, ab.track_results(es, cfg, gt_detections.Noise.create()), tokens
 
 
-def test_zero_noise_ground_truth_is_tracked_perfectly(tracked, real_nusc, real_root, tmp_path):
+def test_zero_noise_ground_truth_is_tracked_perfectly(tracked, real_nusc):
   es, results, _ = tracked
   assert len(es.restrict) > 300
-  m = ab.evaluate_tracking(results, real_root, 'v1.0-mini', 'mini_val', tmp_path, es.restrict,
-                           nusc=real_nusc)
+  metrics, _ = ev_lib.evaluate_tracking(results, real_nusc, SPLIT, restrict=es.restrict)
+  m = metrics.serialize()
   assert m['amota'] == pytest.approx(1.0)
   assert m['ids'] == 0 and m['frag'] == 0
 

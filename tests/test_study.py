@@ -1,22 +1,26 @@
-"""The association study driver (eval/studies/association.py --study) on the small synth world.
+"""The association study (eval/studies/association.py, `cftrack study ...`) on the small synth
+world.
 
-The study's fast scorer must give the devkit's own numbers (`evaluate_tracking`, TrackingEval
-with the restricted ground truth); the ground truth it feeds (`cftrack track --detections gt`'s
-path) must be what the devkit evaluates in the camera's view, by the devkit's own functions; a
-tiny study must run end to end and give a finite AMOTA for every reported variant; the selection
-rule and the command line are checked by hand.
+The ground truth it feeds (`cftrack track --detections gt`'s path) must be what the devkit
+evaluates in the camera's view, by the devkit's own functions; a tiny study must run end to end
+and give a finite AMOTA for every reported variant; its tables must be the association variants
+of eval/studies/ablation.py at the study config's weights; the selection rule, the run cache
+and the command line are checked by hand. That its scores are the devkit's own is
+tests/test_evaluate.py's (`evaluate_tracking` with a precomputed, restricted ground truth).
 """
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.geometry_utils import BoxVisibility
 
-from cftrack_jax import gt_detections
-from cftrack_jax import tracking
+from configs.studies import association as study_config
+from cftrack_jax import cli
+from eval.studies import ablation
 from eval.studies import association as ab
 
 
@@ -24,20 +28,6 @@ from eval.studies import association as ab
 def val(synth_nusc):
   """The world's one mini_val scene (6 samples): each devkit evaluation costs seconds."""
   return ab.prepare('synth val', synth_nusc, 'mini_val')
-
-
-def test_score_equals_devkit_tracking_eval(val, synth_nusc, synth_root, tmp_path):
-  train = val
-  cfg = tracking.TrackConfig.from_config(ab.STUDY_BASE, beta=4.0, delta=4.0, max_age=1,
-                                         propagate=True)
-  nz = gt_detections.Noise.create(**dict(ab.STUDY_NOISE, seed=3))
-  results = ab.track_results(train, cfg, nz)
-  want = ab.evaluate_tracking(results, synth_root, 'v1.0-mini', 'mini_val', tmp_path,
-                              train.restrict, nusc=synth_nusc)
-  got = ab.score(train, results)
-  assert 0.0 < got['amota'] < 1.0   # the noise makes it imperfect, the tracker makes it useful
-  for key in ('amota', 'amotp', 'mota', 'ids', 'frag', 'recall', 'tp', 'fp', 'fn'):
-    assert got[key] == pytest.approx(want[key], nan_ok=True), key
 
 
 def test_study_feeds_what_the_devkit_evaluates_in_view(val, synth_nusc):
@@ -56,38 +46,94 @@ def test_study_feeds_what_the_devkit_evaluates_in_view(val, synth_nusc):
             and a['num_lidar_pts'] + a['num_radar_pts'] > 0):
           want.add((token, a['instance_token']))
   assert val.restrict == want and len(want) > 30
+  assert val.gt.restricted and val.gt.split == 'mini_val'
 
 
-def test_tiny_study_gives_finite_amota_per_variant(val):
+def test_tiny_study_gives_finite_amota_per_variant(val, tmp_path):
   train = val   # the selection is no claim here: this only runs the driver end to end
-  grid = dict(betas=(0.0, 16.0), deltas=(0.0,), ages=(1,), propagates=(True,))
-  report = ab.study(train, [val], seeds=(0,), grid=grid, center_px=(8.0,), log=lambda s: None)
+  scfg = study_config.get_config()
+  scfg.seeds = (0,)
+  scfg.grid.update(betas=(0.0, 16.0), deltas=(0.0,), ages=(1,), propagates=(True,))
+  scfg.center_px = (8.0,)
+  cache = ab.RunCache.load(str(tmp_path / 'cache.json'))
+  report = ab.study(train, [val], scfg, cache, log=lambda s: None)
   chosen = report['chosen']
   assert chosen['beta'] in (0.0, 16.0) and chosen['delta'] == 0.0 and chosen['max_age'] == 1
   rows = report['tables']['synth val']
-  assert set(rows) == set(ab.variants_of(chosen, ab.STUDY_NOISE))
+  assert set(rows) == set(ab.variants_of(chosen, scfg.noise.to_dict()))
   for name, row in rows.items():
     assert math.isfinite(row['amota']) and 0.0 <= row['amota'] <= 1.0, name
     assert math.isfinite(row['ids']) and row['ids'] >= 0, name
   sweep = report['center_px_sweep']['synth val']['8.0']
   full = next(v for k, v in rows.items() if k.startswith('full, chosen ('))
-  assert sweep['full'] == full   # the same run, memoised
+  assert sweep['full'] == full   # the same run, from the cache
   text = ab.markdown(report)
   assert '| full, chosen, hungarian |' in text and '| 8 |' in text
+  # The cache persisted every row: a rerun with the same file evaluates nothing.
+  again = ab.RunCache.load(str(tmp_path / 'cache.json'))
+  assert again.rows == cache.rows
+  assert all(row in again.rows.values() for row in rows.values())
+  json.dumps(report)
+
+
+def test_variants_of_is_the_ablation_table_plus_coasting_rows():
+  """The study's eight rows, as the study defined them before its variants came from
+  ablation.variant_overrides (the literal table of the previous code)."""
+  noise = study_config.get_config().noise.to_dict()
+  m = ab.matched_weights(noise)
+  for b, d, age, prop in ((0.0, 16.0, 2, False), (4.0, 0.0, 1, True), (4.0, 16.0, 0, False)):
+    b1 = b if b > 0 else round(m['beta'], 1)
+    d1 = d if d > 0 else round(m['delta'], 1)
+    coast = max(age, 1)
+    want = {
+        'pixel (CenterTrack)': dict(beta=0.0, delta=0.0, max_age=age, propagate=prop),
+        f'+ depth (beta {b1:g})': dict(beta=b1, delta=0.0, max_age=age, propagate=prop),
+        f'+ velocity (delta {d1:g})': dict(beta=0.0, delta=d1, max_age=age, propagate=prop),
+        f'full, chosen (beta {b:g}, delta {d:g})': dict(beta=b, delta=d, max_age=age,
+                                                        propagate=prop),
+        f'full, matched (beta {m["beta"]:.0f}, delta {m["delta"]:.0f})': dict(
+            beta=m['beta'], delta=m['delta'], max_age=age, propagate=prop),
+        'full, chosen, hungarian': dict(beta=b, delta=d, max_age=age, propagate=prop,
+                                        matcher='hungarian'),
+        f'full, chosen, max_age {coast}, frozen': dict(beta=b, delta=d, max_age=coast,
+                                                       propagate=False),
+        f'full, chosen, max_age {coast}, propagated': dict(beta=b, delta=d, max_age=coast,
+                                                           propagate=True),
+    }
+    chosen = dict(alpha=1.0, beta=b, delta=d, max_age=age, propagate=prop)
+    assert ab.variants_of(chosen, noise) == want
+
+
+def test_gt_ablation_weights_come_from_the_study_config():
+  """`cftrack study gt-ablation`'s five variants at the study config's weights: beta and delta
+  25, max_age 2, propagated, greedy but for hungarian (the previous code's fixed table)."""
+  scfg = study_config.get_config()
+  base = dict(scfg.track.to_dict(), **scfg.gt_ablation.track.to_dict())
+  want = {'pixel': (0.0, 0.0, 'greedy'), 'pixel_depth': (25.0, 0.0, 'greedy'),
+          'pixel_velocity': (0.0, 25.0, 'greedy'), 'full': (25.0, 25.0, 'greedy'),
+          'hungarian': (25.0, 25.0, 'hungarian')}
+  for name in ablation.VARIANTS:
+    cfg = ablation.variant_track_config(name, base)
+    assert (float(cfg.beta), float(cfg.delta), cfg.matcher) == want[name], name
+    assert (float(cfg.alpha), cfg.num_slots, cfg.max_age, cfg.propagate, cfg.gate,
+            cfg.new_thresh, cfg.track_thresh) == (1.0, 96, 2, True, 'area', 0.3, 0.1)
+  with pytest.raises(ValueError, match='unknown association variant'):
+    ablation.variant_overrides('depth_only', base)
 
 
 def test_matched_weights_by_hand():
   m = ab.matched_weights(dict(center_px=8.0, depth_m=1.5, velocity_mps=0.5))
-  assert m['beta'] == pytest.approx(3 * 64 / (2 * 2.25))   # 42.67 m^-2
-  assert m['delta'] == pytest.approx(3 * 64 / (2 * 0.25))  # 384 (m/s)^-2
+  assert m['beta'] == 3.0 * 8.0 ** 2 / (2.0 * 1.5 ** 2)     # 42.67 m^-2, bit for bit
+  assert m['delta'] == 3.0 * 8.0 ** 2 / (2.0 * 0.5 ** 2)    # 384 (m/s)^-2
 
 
 def test_best_prefers_amota_then_fewer_ids_then_grid_order():
+  tie = study_config.get_config().amota_tie
   rows = [dict(beta=0.0, amota=0.5000, ids=9.0), dict(beta=1.0, amota=0.5005, ids=4.0),
           dict(beta=4.0, amota=0.5008, ids=4.0), dict(beta=16.0, amota=0.4, ids=0.0)]
-  assert ab._best(rows, ('beta',)) == {'beta': 1.0}   # within AMOTA_TIE of 0.5008: fewest IDS
+  assert ab._best(rows, ('beta',), tie) == {'beta': 1.0}   # within the tie of 0.5008: fewest IDS
   rows[2]['amota'] = 0.6
-  assert ab._best(rows, ('beta',)) == {'beta': 4.0}
+  assert ab._best(rows, ('beta',), tie) == {'beta': 4.0}
 
 
 def test_empty_split_names_the_dataset(synth_nusc):
@@ -95,14 +141,29 @@ def test_empty_split_names_the_dataset(synth_nusc):
     ab.prepare('none', synth_nusc, 'test')   # no mini scene is in nuScenes test
 
 
-def test_cli_study_flag_parses():
-  args = ab.build_parser().parse_args(
-      ['--study', '--synth', 'runs/x', '--real', '', '--seeds', '0,1', '--search_seeds', '2',
-       '--betas', '0,4', '--deltas', '0', '--ages', '1', '--grid', 'full', '--out', 'o.json'])
-  assert args.study and args.synth == 'runs/x' and args.real == '' and args.grid == 'full'
-  assert ab._floats(args.betas) == (0.0, 4.0) and args.out == 'o.json'
-  assert not ab.build_parser().parse_args(['--root', 'r']).study
+def test_cli_study_flags_parse():
+  parse = cli.build_parser().parse_args
+  args = parse(['study', 'association', '--synth', 'runs/x', '--real', '', '--seeds', '0,1',
+                '--search-seeds', '2', '--betas', '0,4', '--deltas', '0', '--ages', '1',
+                '--grid', 'full', '--out', 'o.json'])
+  assert args.study == 'association' and args.study_module == 'eval.studies.association'
+  assert args.synth == 'runs/x' and args.real == '' and args.grid == 'full'
+  assert args.betas == (0.0, 4.0) and args.seeds == (0, 1) and args.out == 'o.json'
+  scfg = ab.study_config_of(args)
+  assert scfg.grid.betas == (0.0, 4.0) and scfg.search_seeds == (2,) and scfg.grid.mode == 'full'
+  assert ab.command_line(args).startswith('cftrack study association --synth runs/x --real '
+                                          "'' --version v1.0-mini")
+  # The defaults are the study config's.
+  default = ab.study_config_of(parse(['study', 'association']))
+  want = study_config.get_config()
+  assert default.to_dict() == want.to_dict()
+  learn = parse(['study', 'learn-association', '--center-px', '2'])
+  assert (learn.center_px, learn.disp_px, learn.pairs) == (2.0, 2.0, 256)
+  gt = parse(['study', 'gt-ablation', '--root', 'a', '--root', 'b'])
+  assert gt.root == ['a', 'b'] and gt.split == 'mini_val'
   with pytest.raises(SystemExit):
-    ab.build_parser().parse_args(['--study', '--grid', 'random'])
+    parse(['study', 'association', '--grid', 'random'])
   with pytest.raises(SystemExit):
-    ab.main([])   # neither --root nor --study
+    parse(['study', 'gt-ablation'])   # --root is required
+  with pytest.raises(SystemExit):
+    parse(['study'])

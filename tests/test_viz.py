@@ -18,6 +18,7 @@ from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 from pyquaternion import Quaternion
 
 from cftrack_jax import viz
+from cftrack_jax.viz import cli as viz_cli
 
 SCENE = 'scene-0916'
 CAM_W, CAM_H = 1600, 900  # CAM_FRONT; the BEV is a square of the camera's height beside it
@@ -188,10 +189,11 @@ def test_bad_inputs(real_nusc, gt_results, tmp_path):
   first = _scene_tokens(real_nusc)[0]
   broken = dict(gt_results)
   broken[first] = [{k: v for k, v in gt_results[first][0].items() if k != 'tracking_id'}]
-  with pytest.raises(viz.VizError, match=rf"results\[{first}\]\[0\] lacks.*tracking_id"):
+  with pytest.raises(viz.VizError, match=rf"results\['{first}'\]\[0\] has no 'tracking_id'"):
     viz.render_scene(real_nusc, broken, SCENE, tmp_path, max_frames=1)
   broken[first] = [dict(gt_results[first][0], rotation=[1.0, 0.0, 0.0])]
-  with pytest.raises(viz.VizError, match=rf"results\[{first}\]\[0\].rotation must be 4"):
+  with pytest.raises(viz.VizError, match=rf"results\['{first}'\]\[0\]\.rotation = \[1.0, 0.0, "
+                     r"0.0\]: must be a quaternion of 4 finite numbers"):
     viz.render_scene(real_nusc, broken, SCENE, tmp_path, max_frames=1)
   with pytest.raises(viz.VizError, match='tracking_results.json'):
     viz.load_results(tmp_path)
@@ -211,7 +213,7 @@ def test_run_reads_results_folder(real_root, gt_results, tmp_path):
   args = argparse.Namespace(results=str(tmp_path / 'res'), dataroot=str(real_root),
                             version='v1.0-mini', scene=SCENE, out=str(tmp_path / 'out'),
                             cameras='CAM_FRONT', max_frames=2, fmt='gif')
-  assert viz.run(args) == 0
+  assert viz_cli.run(args) == 0
   assert sorted(p.name for p in (tmp_path / 'out' / 'frames').iterdir()) == [
       f'{SCENE}_000.png', f'{SCENE}_001.png']
   assert (tmp_path / 'out' / f'{SCENE}.gif').exists()
@@ -229,9 +231,9 @@ def test_run_reports_bad_input(real_root, tmp_path, capsys):
   args = argparse.Namespace(results=str(tmp_path / 'nowhere'), dataroot=str(real_root),
                             version='v1.0-mini', scene=SCENE, out=str(tmp_path / 'out'),
                             cameras=('CAM_FRONT',))
-  assert viz.run(args) == 2
+  assert viz_cli.run(args) == 2
   assert 'tracking results not found' in capsys.readouterr().err
   (tmp_path / 'r.json').write_text('{"results": {}}')
   args.results, args.version = str(tmp_path / 'r.json'), 'v1.0-trainval'
-  assert viz.run(args) == 2
+  assert viz_cli.run(args) == 2
   assert 'v1.0-trainval' in capsys.readouterr().err

@@ -105,5 +105,6 @@ def make_task(config) -> trainer.Task:
 
 
 def main(argv, debug: bool = False) -> int:
-  """`cftrack train` (argv after the subcommand); debug: raise errors instead of printing."""
+  """`cftrack train`: argv, the arguments after the subcommand or the flags cli parsed (see
+  trainer.main); debug: raise errors instead of printing."""
   return trainer.main(argv, make_task, debug)

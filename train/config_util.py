@@ -10,6 +10,7 @@ the workdir as `config.json` so every run records exactly what it ran.
 
 from __future__ import annotations
 
+import argparse
 import ast
 import dataclasses
 import importlib.util
@@ -164,6 +165,25 @@ def check_workdir(workdir: str | os.PathLike) -> None:
     raise ConfigError(f'--workdir {str(workdir)!r}: a file, not a folder{where}')
 
 
+# The flags of `cftrack train`, declared once (add_train_flags): flag -> add_argument keywords.
+TRAIN_FLAGS = {
+    '--config': dict(required=True, help='configs/X.py'),
+    '--workdir': dict(required=True, help='run folder (resumed if it has checkpoints)'),
+    '--coordinator': dict(help='multi-host: coordinator host:port'),
+    '--num_processes': dict(type=int, help='multi-host: number of processes'),
+    '--process_id': dict(type=int, help='multi-host: this process index'),
+}
+
+
+def add_train_flags(parser: argparse.ArgumentParser, required: bool = True) -> None:
+  """Declares the `cftrack train` flags on `parser` (cli's subcommand and parse_train_argv);
+  required=False leaves the check of the required ones to train_args (its ConfigError)."""
+  for flag, kwargs in TRAIN_FLAGS.items():
+    parser.add_argument(flag, **{**kwargs, 'required': required and kwargs.get('required', False)})
+  parser.epilog = ('Any --config.key=value overrides a config field '
+                   '(e.g. --config.batch_size=16).')
+
+
 @dataclasses.dataclass
 class TrainArgs:
   """The parsed `cftrack train` command line."""
@@ -175,54 +195,50 @@ class TrainArgs:
   process_id: int | None = None
 
 
+def train_args(flags: argparse.Namespace) -> TrainArgs:
+  """TrainArgs of the flags that add_train_flags declared, parsed, and `flags.overrides` (the
+  --config.key=value strings): loads the config, applies the overrides, checks the run."""
+  for flag, kwargs in TRAIN_FLAGS.items():
+    if kwargs.get('required') and getattr(flags, flag[2:]) is None:
+      raise ConfigError(f'{flag} is required')
+  cfg = apply_overrides(load_config(flags.config), getattr(flags, 'overrides', ()))
+  check_run_config(cfg)
+  check_workdir(flags.workdir)
+  return TrainArgs(config=cfg, config_path=flags.config, workdir=flags.workdir,
+                   coordinator=flags.coordinator, num_processes=flags.num_processes,
+                   process_id=flags.process_id)
+
+
+class _TrainParser(argparse.ArgumentParser):
+  """An ArgumentParser whose errors are ConfigErrors (trainer.main prints them, exit status 2)."""
+
+  def error(self, message):
+    raise ConfigError(message)
+
+
 def parse_train_argv(argv: Sequence[str]) -> TrainArgs:
   """Parses `--config X.py [--config.k=v ...] --workdir W [--coordinator H:P ...]`.
 
-  Both `--flag=value` and `--flag value` are accepted; distributed flags are optional
-  (see train/sharding.py for the environment fallbacks).
+  Both `--flag=value` and `--flag value` are accepted, for overrides too; distributed flags are
+  optional (see train/sharding.py for the environment fallbacks).
   """
-  argv = list(argv)
-  opts: dict[str, str] = {}
-  overrides: list[str] = []
-  known = ('--config', '--workdir', '--coordinator', '--num_processes', '--process_id')
-  i = 0
-  while i < len(argv):
-    arg = argv[i]
-    if arg.startswith('--config.'):
-      if '=' not in arg:
-        if i + 1 >= len(argv):
-          raise ConfigError(f'{arg}: missing value')
-        arg, i = f'{arg}={argv[i + 1]}', i + 1
-      overrides.append(arg)
-    else:
-      name, eq, value = arg.partition('=')
-      if name not in known:
-        raise ConfigError(f'unknown argument {arg!r} (expected one of {", ".join(known)} '
-                          'or --config.key=value)')
-      if not eq:
-        if i + 1 >= len(argv):
-          raise ConfigError(f'{name}: missing value')
-        value, i = argv[i + 1], i + 1
-      opts[name] = value
-    i += 1
-  for required in ('--config', '--workdir'):
-    if required not in opts:
-      raise ConfigError(f'{required} is required')
-  cfg = apply_overrides(load_config(opts['--config']), overrides)
-  check_run_config(cfg)
-  check_workdir(opts['--workdir'])
-
-  def _int(name):
-    if name not in opts:
-      return None
-    try:
-      return int(opts[name])
-    except ValueError:
-      raise ConfigError(f'{name}={opts[name]!r} is not an integer') from None
-
-  return TrainArgs(config=cfg, config_path=opts['--config'], workdir=opts['--workdir'],
-                   coordinator=opts.get('--coordinator'),
-                   num_processes=_int('--num_processes'), process_id=_int('--process_id'))
+  joined, items = [], iter(argv)
+  for arg in items:   # `--config.key value` -> `--config.key=value`
+    if arg.startswith('--config.') and '=' not in arg:
+      value = next(items, None)
+      if value is None:
+        raise ConfigError(f'{arg}: missing value')
+      arg = f'{arg}={value}'
+    joined.append(arg)
+  parser = _TrainParser(prog='cftrack train', allow_abbrev=False)
+  add_train_flags(parser, required=False)
+  flags, rest = parser.parse_known_args(joined)
+  for arg in rest:
+    if not arg.startswith('--config.'):
+      raise ConfigError(f'unknown argument {arg!r} (expected one of {", ".join(TRAIN_FLAGS)} '
+                        'or --config.key=value)')
+  flags.overrides = rest
+  return train_args(flags)
 
 
 def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike) -> pathlib.Path:

@@ -6,7 +6,7 @@ key (each step folds its step number in) and the number of updates skipped for a
 loss or gradient. The optax transformation is static metadata (`pytree_node=False`), so the
 state passes through `jax.jit`, donation and orbax as a plain pytree of arrays.
 
-The optimiser is the paper's (reference §8): Adam with torch's defaults (b1 0.9, b2 0.999,
+The optimiser is the paper's (docs/reference.md §8): Adam with torch's defaults (b1 0.9, b2 0.999,
 eps 1e-8), no weight decay, no warm-up, no clipping, and a step schedule multiplying the rate
 by 0.1 at each of `train.lr_steps`. A boundary >= 1 is an epoch, a boundary in (0, 1) a
 fraction of the run. A skipped (non-finite) update leaves the whole state, Adam's own step

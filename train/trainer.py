@@ -65,6 +65,7 @@ the first step past that wall time, counted from the first step)}.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import functools
 import json
@@ -437,15 +438,19 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
   return state
 
 
-def main(argv: Sequence[str], make_task: Callable[[ml_collections.ConfigDict], Task],
-         debug: bool = False) -> int:
-  """`cftrack train` (argv without the program and subcommand): parse, start hosts, train.
+def main(argv: Sequence[str] | argparse.Namespace,
+         make_task: Callable[[ml_collections.ConfigDict], Task], debug: bool = False) -> int:
+  """`cftrack train`: parse, start hosts, train. argv: the command line without the program and
+  subcommand, or the flags cli already parsed (config_util.add_train_flags, plus .overrides).
 
   Returns 0, 2 after printing a bad command line or config, 1 after printing why the run
   stopped; debug: raise those errors instead (their traceback).
   """
   try:
-    args = config_util.parse_train_argv(argv)
+    if isinstance(argv, argparse.Namespace):
+      args = config_util.train_args(argv)
+    else:
+      args = config_util.parse_train_argv(argv)
     sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     train(args.config, args.workdir, make_task(args.config))
   except (config_util.ConfigError, TrainError, ckpt_lib.CheckpointError) as e:

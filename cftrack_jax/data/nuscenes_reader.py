@@ -1,7 +1,7 @@
 """Reads nuScenes (real or written by `cftrack synth`) into host-side per-camera sample records.
 
 The unit is a *sequence*: the key frames of one scene seen by one camera, in time order (a
-"video" in CenterTrack's sense, §1.1 of the reference digest). For every sample the reader returns
+"video" in CenterTrack's sense, docs/reference.md §1.1). For every sample the reader returns
 a `SampleRecord` of NumPy arrays:
 
 * the camera: full-res image path, calib [3,4] = [K|0], cam_to_ego and ego_to_global [4,4];
@@ -244,7 +244,7 @@ def load_radar_sweep(path: str) -> np.ndarray:
 
 def radar_in_camera(nusc, sample: dict, camera: str, opts: ReaderOptions
                     ) -> tuple[np.ndarray, np.ndarray, dict]:
-  """Aggregated radar of the camera's radars, in the camera frame (§2.1-2.2 of the digest).
+  """Aggregated radar of the camera's radars, in the camera frame (docs/reference.md §2.1-2.2).
 
   Returns (radar [max_pc,8] f32, mask [max_pc] bool, stats).
   """
@@ -323,7 +323,7 @@ def check_annotation(nusc, ann: dict) -> None:
 
 
 def occluded(bbox: np.ndarray, depth: np.ndarray, dim: np.ndarray) -> np.ndarray:
-  """CenterFusion's occlusion filter (§1.1): [O] True if box i is strictly inside a box j and
+  """CenterFusion's occlusion filter (docs/reference.md §1.1): [O] True if box i is strictly inside a box j and
   depth_i - min(dim_i)/2 > depth_j + max(dim_j)/2. bbox [O,4], depth [O], dim [O,3]."""
   bi, bj = bbox[:, None], bbox[None, :]
   inside = ((bi[..., 0] > bj[..., 0]) & (bi[..., 1] > bj[..., 1]) & (bi[..., 2] < bj[..., 2])
@@ -359,7 +359,7 @@ def pad_boxes(fields: dict, max_objs: int) -> tuple[types.Boxes, int]:
 def boxes_in_camera(nusc, sample: dict, camera: str, calib: np.ndarray, size: tuple[int, int],
                     cam_to_global: np.ndarray, track_ids: dict, opts: ReaderOptions
                     ) -> tuple[types.Boxes, dict]:
-  """Ground-truth boxes of the 10 detection classes in the camera frame (§1.1)."""
+  """Ground-truth boxes of the 10 detection classes in the camera frame (docs/reference.md §1.1)."""
   _, boxes, _ = nusc.get_sample_data(sample['data'][camera], box_vis_level=BoxVisibility.ANY)
   for box in boxes:
     check_annotation(nusc, nusc.get('sample_annotation', box.token))

@@ -8,7 +8,7 @@ batches each worker's slice of the index stream, so batches are reproducible for
 (seed, num_workers), also after a resume (get_state / set_state are grain's own, and grain refuses
 a state saved with another worker count).
 
-Per example (CenterTrack §1.6, CenterFusion §1.3-1.4, §2.2-2.3):
+Per example (docs/reference.md: CenterTrack §1.6, CenterFusion §1.3-1.4, §2.2-2.3):
 * the previous frame is drawn uniformly from |df| < max_frame_dist of the same (scene, camera)
   sequence (it may be the frame itself or a future one); test mode takes exactly df = -1;
 * flip, shift/scale (or random crop) and colour are drawn; the previous image shares the flip and

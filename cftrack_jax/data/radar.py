@@ -1,4 +1,4 @@
-"""CenterFusion's radar pillar map `pc_dep` (§2.2 step 5 and §2.3 of the reference digest).
+"""CenterFusion's radar pillar map `pc_dep` (docs/reference.md §2.2 step 5 and §2.3).
 
 Each radar point becomes a pillar 1.5 m tall (h, w, l = pillar_dims) standing UP from the point.
 Its eight corners are projected with the full-res calib and mapped to the output map by

@@ -1,6 +1,6 @@
 """Frustum association of radar pillars with objects -> the radar heatmap pc_hm, in the graph.
 
-CenterFusion's middle-fusion step (reference digest, section 3). For each object (ground-truth
+CenterFusion's middle-fusion step (docs/reference.md §3). For each object (ground-truth
 boxes in training, the primary heads' top-K peaks at inference), in order:
 
 1. ROI: the pixels of the pillar map pc_dep inside the object's output-space 2D box,
@@ -264,7 +264,7 @@ def nms(heat: jax.Array) -> jax.Array:
 
 
 def gt_objects(boxes: types.Boxes, calib, trans_output, out_hw, fusion_cfg):
-  """Training objects of one frame (§3.3): GT boxes in output space, clipped.
+  """Training objects of one frame (docs/reference.md §3.3): GT boxes in output space, clipped.
 
   Args:
     boxes: Boxes of one frame (O objects, full-res). calib: [3,4]; trans_output: [2,3].
@@ -290,7 +290,7 @@ def gt_objects(boxes: types.Boxes, calib, trans_output, out_hw, fusion_cfg):
 
 
 def predicted_objects(outputs, calib, trans_output, k: int, fusion_cfg):
-  """Inference objects of one frame (§3.4): the top-K peaks of the primary heads.
+  """Inference objects of one frame (docs/reference.md §3.4): the top-K peaks of the primary heads.
 
   Args:
     outputs: {name: [Ho,Wo,C]} raw primary-head outputs (hm, wh, reg, dep, dim, rot).

@@ -24,7 +24,7 @@ from cftrack_jax.model import dla
 from cftrack_jax.model import fusion
 from cftrack_jax.model import heads
 
-# CenterNet's BGR image statistics (digest §1.3).
+# CenterNet's BGR image statistics (docs/reference.md §1.3).
 MEAN_BGR = np.array([0.40789654, 0.44719302, 0.47026115], np.float32)
 STD_BGR = np.array([0.28863828, 0.27408164, 0.27809835], np.float32)
 

@@ -1,5 +1,5 @@
-"""NumPy reference procedures of the original code, written from the digest
-(../shared/reference/centerfusion_centertrack.md): the oracles of the tests and the baselines that
+"""NumPy reference procedures of the original code, written from the facts of
+docs/reference.md: the oracles of the tests and the baselines that
 the benchmarks race. Nothing here imports the library.
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 
 
 def centertrack_greedy(ct, tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
-  """CenterTrack's Tracker.step distance, gates and greedy_assignment (digest §7.2), float64.
+  """CenterTrack's Tracker.step distance, gates and greedy_assignment (docs/reference.md §7.2), float64.
 
   Squared distance between (ct + tracking) and the track ct, gated by both box areas and the
   class; rows in order take their argmin while it is < 1e16, and the column is set to 1e18.
@@ -38,7 +38,7 @@ def centertrack_greedy(ct, tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
 
 
 # ============================================================================= CenterFusion
-# Frustum association (digest §3.1-3.4), object by object with NumPy slicing on CHW maps
+# Frustum association (docs/reference.md §3.1-3.4), object by object with NumPy slicing on CHW maps
 # (negative slice starts included): the oracle for parity=True and parity=False.
 def ref_alpha2rot_y(alpha, x, cx, fx):
   rot_y = alpha + np.arctan2(x - cx, fx)
@@ -71,7 +71,7 @@ def ref_half_depth(dim, rot_y):
 
 
 def ref_pc_dep_to_hm(pc_hm, pc_dep, dep, bbox, dist_thresh, max_pc_dist, ratio=0.3):
-  """pc_dep_to_hm on CHW maps (in place), exactly as the digest's §3.1."""
+  """pc_dep_to_hm on CHW maps (in place), exactly as docs/reference.md §3.1."""
   bbox = np.asarray(bbox, np.float32)
   ct = np.array([(bbox[0] + bbox[2]) / 2, (bbox[1] + bbox[3]) / 2], np.float32)
   bi = np.array([np.floor(bbox[0]), np.floor(bbox[1]), np.ceil(bbox[2]), np.ceil(bbox[3])],
@@ -100,7 +100,7 @@ def ref_pc_dep_to_hm(pc_hm, pc_dep, dep, bbox, dist_thresh, max_pc_dist, ratio=0
 
 
 def ref_gt_pc_hm(pc_dep_hwc, boxes, calib, trans_output, max_pc_dist, parity):
-  """§3.3: GT boxes in annotation order, output-space clipped boxes. Returns HWC."""
+  """docs/reference.md §3.3: GT boxes in annotation order, output-space clipped boxes. Returns HWC."""
   pc_dep = np.ascontiguousarray(np.asarray(pc_dep_hwc).transpose(2, 0, 1))
   out_h, out_w = pc_dep.shape[1:]
   pc_hm = np.zeros_like(pc_dep)
@@ -135,7 +135,7 @@ def ref_sigmoid(x):
 
 
 def ref_pred_pc_hm(pc_dep_hwc, outputs, calib, trans_output, k, max_pc_dist, parity):
-  """§3.4 generate_pc_hm (parity) or the paper's procedure; outputs are HWC. Returns HWC."""
+  """docs/reference.md §3.4 generate_pc_hm (parity) or the paper's procedure; outputs are HWC. Returns HWC."""
   pc_dep = np.ascontiguousarray(np.asarray(pc_dep_hwc).transpose(2, 0, 1))
   out_h, out_w = pc_dep.shape[1:]
   hm = np.asarray(outputs['hm']).transpose(2, 0, 1)   # C,H,W

@@ -11,7 +11,7 @@ Each benchmark lives in its own module and returns a flat dict of figures:
 This dispatcher adds what makes figures comparable across runs: the machine (CPU model, cores,
 the load average when the benchmark started, jax backend and device kind) and the flags. A ratio
 against a reference is named `<what>_speedup` = reference time / our time, both measured in the
-same run (DESIGN.md), so the ratio survives a change of machine that the raw times do not.
+same run (docs/design.md §12), so the ratio survives a change of machine that the raw times do not.
 `--quick` runs fewer repetitions and smaller inputs: a smoke test of the command, not figures to
 quote.
 """

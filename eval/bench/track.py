@@ -1,6 +1,6 @@
 """`cftrack bench track`: the association and the scene scan against their references.
 
-Figures (flat, DESIGN.md: a ratio against a reference measured in the same run is
+Figures (flat, docs/design.md §12: a ratio against a reference measured in the same run is
 `<what>_speedup` = reference time / our time):
 
 * association_ms: the vmapped, jitted greedy association (costs + matching) of `frames` frames of

@@ -1,16 +1,21 @@
-"""The paper's association ablation on the same network outputs (`cftrack eval --ablation ...`).
-
-`cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
-to its results. The ablation replays those detections through the same scanned tracker with
-each association variant, so the variants differ in nothing but the association:
+"""The paper's association ablation: the five association variants, and their replay on the same
+network outputs (`cftrack eval --ablation association ...`).
 
   pixel           CenterTrack: alpha * |p + D - p_track|^2 (beta = delta = 0)
   pixel_depth     + beta * (d - d_track)^2
   pixel_velocity  + delta * |v - v_track|^2
-  full            the full cost (alpha, beta, delta of the run's config)
+  full            the full cost (alpha, beta, delta of the base config)
   hungarian       the full cost, optimal assignment (optax) instead of greedy
 
-Each variant is exported and scored with the devkit's TrackingEval; the table goes into
+`variant_overrides` defines each variant once, on top of a base cfg.track: here the run's
+config; `cftrack study gt-ablation` and the study's table (eval/studies/association.py) use the
+study config's (configs/studies/association.py).
+
+`cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
+to its results. The ablation replays those detections through the same scanned tracker with
+each variant, so the variants differ in nothing but the association. Each variant is exported
+(R/ablation/<variant>/tracking_results.json) and scored with the devkit's TrackingEval
+(`evaluate.evaluate_tracking`, the split's ground truth built once); the table goes into
 R/metrics.json under "ablation" and R/ablation.md.
 """
 
@@ -18,11 +23,14 @@ from __future__ import annotations
 
 import json
 import pathlib
+from collections.abc import Mapping
 
 import ml_collections
 
+from cftrack_jax import export
 from cftrack_jax import file_detections
 from cftrack_jax import tracking
+from cftrack_jax.data import nuscenes_reader
 from eval import evaluate
 from eval import summary
 from eval import track as track_lib
@@ -31,20 +39,31 @@ VARIANTS = ('pixel', 'pixel_depth', 'pixel_velocity', 'full', 'hungarian')
 COLUMNS = ('amota', 'amotp', 'mota', 'motar', 'recall', 'ids', 'frag')
 
 
-def variant_track_config(track_cfg: ml_collections.ConfigDict, variant: str):
-  """tracking.TrackConfig of one variant, from the run's cfg.track (its alpha, beta, delta)."""
+def variant_overrides(variant: str, track: Mapping) -> dict:
+  """cfg.track overrides that make `track` (a cfg.track or its dict) association `variant`.
+
+  The weights kept are track's own: pixel_depth keeps its beta, pixel_velocity its delta.
+  """
   if variant not in VARIANTS:
     raise ValueError(f'unknown association variant {variant!r}; expected one of {VARIANTS}')
-  beta, delta = float(track_cfg.beta), float(track_cfg.delta)
-  over = {'pixel': dict(beta=0.0, delta=0.0), 'pixel_depth': dict(beta=beta, delta=0.0),
-          'pixel_velocity': dict(beta=0.0, delta=delta), 'full': {},
+  return {'pixel': dict(beta=0.0, delta=0.0),
+          'pixel_depth': dict(beta=float(track['beta']), delta=0.0),
+          'pixel_velocity': dict(beta=0.0, delta=float(track['delta'])),
+          'full': {},
           'hungarian': dict(matcher='hungarian')}[variant]
-  return tracking.TrackConfig.from_config(track_cfg, **over)
 
 
-def ablation_from_results(results_dir, dataroot, version: str, split: str,
-                          variants=VARIANTS) -> dict:
-  """Replays R/detections.npz with each variant; returns {variant: tracking metrics}."""
+def variant_track_config(variant: str, track: Mapping) -> tracking.TrackConfig:
+  """tracking.TrackConfig of one variant on top of `track` (e.g. the run's cfg.track)."""
+  return tracking.TrackConfig.from_config(track, **variant_overrides(variant, track))
+
+
+def ablation_from_results(results_dir, dataroot, version: str, split: str, variants=VARIANTS,
+                          nusc=None) -> dict:
+  """Replays R/detections.npz with each variant; returns {variant: tracking metrics}.
+
+  nusc: a loaded NuScenes of (dataroot, version) (default: loaded here).
+  """
   results_dir = pathlib.Path(results_dir)
   run_file = results_dir / 'run.json'
   if not (results_dir / 'detections.npz').exists() or not run_file.exists():
@@ -54,18 +73,21 @@ def ablation_from_results(results_dir, dataroot, version: str, split: str,
   run = json.loads(run_file.read_text())
   cfg = ml_collections.ConfigDict(run['config'])
   cfg.dataroot, cfg.version = str(dataroot), version
+  if nusc is None:
+    nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   seqs = track_lib.load_split(cfg, split)
   recorded = track_lib.load_detections(results_dir / 'detections.npz')
+  gt = evaluate.tracking_ground_truth(nusc, split)
   table = {}
   for variant in variants:
-    track_cfg = variant_track_config(cfg.track, variant)
     results, _ = track_lib.track_split(cfg, seqs, file_detections.replay, None,
                                        run['scenes_per_batch'], extras=recorded,
-                                       track_cfg=track_cfg)
+                                       track_cfg=variant_track_config(variant, cfg.track))
+    content = track_lib.results_dicts(results, seqs, kinds=('tracking',))['tracking']
     out = results_dir / 'ablation' / variant
-    track_lib.write_results(results, seqs, out, kinds=('tracking',))
-    metrics = evaluate.evaluate(out, dataroot, version, split, out_dir=out, render=False)
-    table[variant] = {k: metrics['tracking'][k] for k in COLUMNS}
+    export.write_results(out / evaluate.RESULT_FILES['tracking'], content)
+    metrics, _ = evaluate.evaluate_tracking(content, nusc, split, out_dir=out, gt=gt)
+    table[variant] = {k: evaluate.tracking_section(metrics)[k] for k in COLUMNS}
   return table
 
 

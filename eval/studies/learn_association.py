@@ -15,18 +15,17 @@ and the starting point for learning them end to end.
 
 `learn_weights` fits them on pairs of frames (the previous frame's objects as tracks, this
 frame's as detections, some objects born or gone) drawn with known noise; `analytic_weights` is
-the formula above. Run it:
+the formula above (`inverse_variance_weights`, which the association study's noise-matched
+weights share). Run it (defaults: configs/studies/association.py, learn_association):
 
-    python -m eval.studies.learn_association [--center-px 4] [--disp-px 2] [--depth-m 1.5] [--vel-mps 0.5]
+    cftrack study learn-association [--center-px 4] [--disp-px 2] [--depth-m 1.5] [--vel-mps 0.5]
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -37,23 +36,49 @@ from cftrack_jax import association
 from cftrack_jax import association_loss
 from cftrack_jax import tracking
 from cftrack_jax import types
+from configs.studies import association as study_config
 
 
 @dataclasses.dataclass(frozen=True)
 class PairNoise:
   """Per-axis standard deviations: detection and track centres (px), the detection's
   displacement (px), depths (m) and velocities (m/s) of both sides."""
-  center_px: float = 4.0
-  disp_px: float = 2.0
-  depth_m: float = 1.5
-  vel_mps: float = 0.5
+  center_px: float
+  disp_px: float
+  depth_m: float
+  vel_mps: float
+
+  @classmethod
+  def default(cls) -> 'PairNoise':
+    """The study config's (configs/studies/association.py, learn_association.noise)."""
+    return cls(**study_config.get_config().learn_association.noise.to_dict())
+
+
+def residual_variances(noise: PairNoise) -> tuple[float, float, float]:
+  """Per-axis variances of the three residuals between a detection and its own track.
+
+  Pixel (p_i + D_i - p_j: the detection's and the track's centre, the displacement), px^2;
+  depth (both sides), m^2; velocity (both sides), (m/s)^2.
+  """
+  return (2 * noise.center_px ** 2 + noise.disp_px ** 2, 2 * noise.depth_m ** 2,
+          2 * noise.vel_mps ** 2)
+
+
+def inverse_variance_weights(variances: tuple[float, float, float],
+                             scale: float) -> dict[str, float]:
+  """alpha, beta, delta = scale / the variance of each residual (px^2, m^2, (m/s)^2).
+
+  scale 1/2: the Gaussian negative log-likelihood's weights (`analytic_weights`); scale = the
+  pixel variance: the same weights relative to alpha = 1 (the association study's
+  noise-matched weights).
+  """
+  var_p, var_d, var_v = variances
+  return {'alpha': scale / var_p, 'beta': scale / var_d, 'delta': scale / var_v}
 
 
 def analytic_weights(noise: PairNoise) -> dict[str, float]:
   """The Gaussian negative log-likelihood's weights (px^-2, m^-2, (m/s)^-2)."""
-  var_p = 2 * noise.center_px ** 2 + noise.disp_px ** 2  # detection + track centre, displacement
-  return {'alpha': 1 / (2 * var_p), 'beta': 1 / (4 * noise.depth_m ** 2),
-          'delta': 1 / (4 * noise.vel_mps ** 2)}
+  return inverse_variance_weights(residual_variances(noise), 0.5)
 
 
 def make_pairs(seed: int, pairs: int, noise: PairNoise, objects: int = 16, slots: int = 24,
@@ -147,7 +172,7 @@ def _fit(log_w, dets, tracks, target, steps: int = 1000, lr: float = 0.05):
   return w, losses
 
 
-def learn_weights(noise: PairNoise, pairs: int = 256, seed: int = 0,
+def learn_weights(noise: PairNoise, pairs: int, seed: int,
                   init=(1e-2, 1e-2, 1e-2, 5.0)) -> dict:
   """Fits (alpha, beta, delta, unmatched cost) on `pairs` frame pairs drawn with `noise`."""
   data = jax.device_put(make_pairs(seed, pairs, noise))
@@ -160,17 +185,9 @@ def learn_weights(noise: PairNoise, pairs: int = 256, seed: int = 0,
           'loss_first': float(losses[0]), 'loss_last': float(losses[-1])}
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog='python -m eval.studies.learn_association', description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  defaults = PairNoise()
-  p.add_argument('--center-px', type=float, default=defaults.center_px)
-  p.add_argument('--disp-px', type=float, default=defaults.disp_px)
-  p.add_argument('--depth-m', type=float, default=defaults.depth_m)
-  p.add_argument('--vel-mps', type=float, default=defaults.vel_mps)
-  p.add_argument('--pairs', type=int, default=256)
-  p.add_argument('--seed', type=int, default=0)
-  args = p.parse_args(argv)
+def run(args) -> int:
+  """`cftrack study learn-association` (flags in cftrack_jax/cli.py): prints the learned and
+  the analytic weights as JSON."""
   noise = PairNoise(args.center_px, args.disp_px, args.depth_m, args.vel_mps)
   got = learn_weights(noise, args.pairs, args.seed)
   want = analytic_weights(noise)
@@ -178,7 +195,3 @@ def main(argv=None) -> int:
          'ratio': {k: got[k] / want[k] for k in want}}
   print(json.dumps(out, indent=1))
   return 0
-
-
-if __name__ == '__main__':
-  sys.exit(main())

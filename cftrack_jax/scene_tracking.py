@@ -1,0 +1,288 @@
+"""Scene mode: one world-frame track state for all C cameras of a scene, one scan per scene.
+
+`cfg.track.mode = 'scene'`. Where camera mode (tracking.py) follows each (scene, camera)
+sequence alone in that camera's image, scene mode keeps M track slots per scene in the nuScenes
+global frame (`WorldTracks`) and runs every camera of a sample in one step:
+
+1. pre_hm: each camera draws the tracks projected into it as it was at the previous sample
+   (its previous pose, the tracks' last positions: the frame of its pre_image), so a track seen
+   by one camera is already in the next camera's previous-detection heatmap.
+2. detect_fn on all C frames (vmapped), detections lifted to the global frame with each
+   camera's own pose (world.camera_to_world).
+3. Cross-camera duplicates merged (world.merge_duplicates): one detection per object.
+4. Association with CFTrack's cost, ego-motion compensated, for a detection seen in camera c
+   (`scene_costs`): the pixel term compares its centre plus its displacement with the track's
+   last world position projected into camera c as it was at the previous sample (the
+   displacement head predicts image motion, ego motion included); the depth term compares its
+   depth with the track's position predicted to now by its own velocity, in camera c's frame
+   now; the velocity term compares global velocities. A track that does not project into
+   camera c's previous image is gated by its ground-plane distance instead (`GROUND_GATE_M`),
+   the distance scaled to pixels at the detection's depth (f / z) so that both kinds of pair
+   rank in the same units. The matchers are association.match's.
+5. The lifecycle is camera mode's (tracking.lifecycle); coasting tracks move with their world
+   velocity.
+
+Ids are unique per scene with no camera blocks (one counter). The outputs (`WorldOutput`) are
+global boxes, one per object per sample, exported as they are (eval/track.py).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cftrack_jax import association
+from cftrack_jax import tracking
+from cftrack_jax import types
+from cftrack_jax import world
+
+GROUND_GATE_M = 2.0   # m: ground-plane gate of a track outside the detection's camera view
+MIN_DEPTH = 1.0       # m: the depth floor of the ground gate's metres-to-pixels scale
+
+
+@struct.dataclass
+class WorldTracks:
+  """The scene-mode tracker's memory: M slots in the global frame, C cameras.
+
+  id: [M] i32 (-1 empty); cls, attribute: [M] i32; score: [M]; age, active: [M] i32 (as
+  types.TrackState); location: [M,3] global box centre (m); velocity: [M,3] global (m/s);
+  dim: [M,3] (h, w, l) m; yaw: [M] heading about global z (rad); next_id: [] i32;
+  time: [] f32 s of the last update (-1: none yet); pre_image: [C,H,W,3] uint8 each camera's
+  previous input image; pre_cam_to_global: [C,4,4] each camera's pose at the last update.
+  """
+  id: jax.Array
+  cls: jax.Array
+  score: jax.Array
+  age: jax.Array
+  active: jax.Array
+  attribute: jax.Array
+  location: jax.Array
+  velocity: jax.Array
+  dim: jax.Array
+  yaw: jax.Array
+  next_id: jax.Array
+  time: jax.Array
+  pre_image: jax.Array
+  pre_cam_to_global: jax.Array
+
+
+@struct.dataclass
+class WorldOutput:
+  """What scene mode reports for one sample, M slots (valid marks the reported ones).
+
+  id: [M] i32 unique in the scene; score: [M]; cls, attribute: [M] i32; location: [M,3]
+  global (m); dim: [M,3] (h, w, l); yaw: [M] global heading (rad); velocity: [M,3] global
+  (m/s); age: [M] i32; valid: [M] bool.
+  """
+  id: jax.Array
+  score: jax.Array
+  cls: jax.Array
+  attribute: jax.Array
+  location: jax.Array
+  dim: jax.Array
+  yaw: jax.Array
+  velocity: jax.Array
+  age: jax.Array
+  valid: jax.Array
+
+
+@struct.dataclass
+class WorldDetections:
+  """One sample's detections of all cameras, flattened [N = C*K], lifted to the global frame.
+
+  dets: types.Detections [N] (camera-frame fields as decoded, valid after the merge);
+  camera: [N] i32 the camera of each; location, velocity: [N,3] global; yaw: [N] global.
+  """
+  dets: types.Detections
+  camera: jax.Array
+  location: jax.Array
+  velocity: jax.Array
+  yaw: jax.Array
+
+
+def init_world(num_slots: int, num_cameras: int, image_hw) -> WorldTracks:
+  """An empty scene tracker: M slots, C cameras, pre_image zeros [C,H,W,3]."""
+  m, c = num_slots, num_cameras
+  f = lambda *s: jnp.zeros((m,) + s, jnp.float32)
+  i = lambda v: jnp.full((m,), v, jnp.int32)
+  return WorldTracks(
+      id=i(-1), cls=i(-1), score=f(), age=i(0), active=i(0), attribute=i(-1), location=f(3),
+      velocity=f(3), dim=f(3), yaw=f(), next_id=jnp.int32(1), time=jnp.float32(-1.0),
+      pre_image=jnp.zeros((c,) + tuple(image_hw) + (3,), jnp.uint8),
+      pre_cam_to_global=jnp.tile(jnp.eye(4, dtype=jnp.float32), (c, 1, 1)))
+
+
+def image_wh(calib) -> jax.Array:
+  """[...,2] the full-res image size (W, H) implied by a centred principal point (nuScenes)."""
+  return 2.0 * calib[..., :2, 2]
+
+
+def camera_view(tracks: WorldTracks, location, cam_to_global, calib) -> types.TrackState:
+  """The tracks at world positions `location` [M,3] as camera-mode slots of one camera.
+
+  Centre, box, depth, location, rot_y and velocity in that camera's frame and image
+  (world.world_to_camera, world.project_boxes); id is -1 for a track that is not visible
+  (behind the camera or outside its image), so render_pre_hm and the image gates skip it.
+  """
+  loc, rot_y, vel = world.world_to_camera(location, tracks.yaw, tracks.velocity, cam_to_global)
+  proj = world.project_boxes(loc, tracks.dim, rot_y, calib, image_wh(calib),
+                             rotation=world.world_box_rotation(tracks.yaw, cam_to_global))
+  return types.TrackState(
+      id=jnp.where(proj.visible, tracks.id, -1), cls=tracks.cls, center=proj.center,
+      bbox=proj.bbox, depth=proj.depth, velocity=vel, score=tracks.score, age=tracks.age,
+      active=tracks.active, location=loc, dim=tracks.dim, rot_y=rot_y,
+      attribute=tracks.attribute, next_id=tracks.next_id, pre_image=tracks.pre_image[0],
+      time=tracks.time)
+
+
+def lift(dets: types.Detections, frames: types.Frame) -> WorldDetections:
+  """Detections [C,K] of C cameras (camera frames) -> WorldDetections [C*K]."""
+  c, k = dets.score.shape
+  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
+  loc, yaw, vel = jax.vmap(world.camera_to_world)(dets.location, dets.rot_y, dets.velocity,
+                                                  to_global)
+  flat = lambda x: x.reshape((c * k,) + x.shape[2:])
+  camera = jnp.repeat(jnp.arange(c, dtype=jnp.int32), k)
+  return WorldDetections(dets=jax.tree.map(flat, dets), camera=camera, location=flat(loc),
+                         velocity=flat(vel), yaw=flat(yaw))
+
+
+def scene_costs(wd: WorldDetections, tracks: WorldTracks, frames: types.Frame, dt,
+                cfg: tracking.TrackConfig) -> association.Costs:
+  """CFTrack's cost, ego-motion compensated, between N lifted detections and M world tracks.
+
+  See the module docstring (step 4). Returns Costs [N,M]. One definition of the cost
+  (association.pair_costs) in two spaces: image pixels where the track projects into the
+  detection's camera as it was at the previous sample, and the ground plane (metres scaled to
+  pixels by f / z at the detection's depth) where it does not.
+  """
+  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
+  predicted = tracks.location + tracks.velocity * dt
+  before = jax.vmap(camera_view, (None, None, 0, 0))(tracks, tracks.location,
+                                                     tracks.pre_cam_to_global, frames.calib)
+  now = jax.vmap(camera_view, (None, None, 0, 0))(tracks, predicted, to_global, frames.calib)
+  cam = wd.camera
+  gather = lambda x: x[cam]                                                     # [C,M] -> [N,M]
+  d = wd.dets
+  det = association.detection_slots(d.replace(velocity=wd.velocity))
+  trk = association.track_slots(before)                                          # [C,M]
+  v = tracks.velocity
+  trk = trk._replace(depth=now.depth, vx=jnp.broadcast_to(v[:, 0], trk.vx.shape),
+                     vy=jnp.broadcast_to(v[:, 1], trk.vy.shape),
+                     vz=jnp.broadcast_to(v[:, 2], trk.vz.shape),
+                     valid=jnp.broadcast_to(tracks.id >= 0, trk.valid.shape))
+  trk = jax.tree.map(gather, trk)
+  det = jax.tree.map(lambda x: x[:, None], det)
+  in_view = gather(before.id >= 0)                                               # [N,M]
+  image = association.pair_costs(det, trk, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
+                                 radius=cfg.radius)
+  # The ground plane: positions in metres scaled to the detection's pixels (f / z).
+  focal = frames.calib[cam, 0, 0]
+  scale = (focal / jnp.maximum(d.depth, MIN_DEPTH))[:, None]                    # [N,1] px/m
+  area = (scale * GROUND_GATE_M) ** 2
+  ground = association.pair_costs(
+      det._replace(x=scale * wd.location[:, None, 0], y=scale * wd.location[:, None, 1],
+                   area=area),
+      trk._replace(x=scale * predicted[None, :, 0], y=scale * predicted[None, :, 1],
+                   area=area),
+      cfg.alpha, cfg.beta, cfg.delta, gate='area')
+  pick = lambda a, b: jnp.where(in_view, a, b)
+  return association.Costs(cost=pick(image.cost, ground.cost),
+                           allowed=pick(image.allowed, ground.allowed),
+                           pixel=pick(image.pixel, ground.pixel))
+
+
+def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame,
+           cfg: tracking.TrackConfig, merge_rule: str = 'center'
+           ) -> tuple[WorldTracks, WorldOutput]:
+  """One scene-mode step after detection: merge, associate, lifecycle, report.
+
+  frames: the sample's C frames; a sample whose first camera is padding (valid False) leaves
+  the state unchanged and reports nothing. Detections must be sorted by descending score
+  within each camera; they are ranked by score across cameras here.
+  """
+  valid_sample = frames.valid[0]
+  now = frames.timestamp[0]
+  first = tracks.time < 0
+  dt = jnp.where(first, 0.0, jnp.maximum(now - tracks.time, 0.0))
+  d = wd.dets
+  keep = world.merge_duplicates(
+      wd.location, d.dim, wd.yaw, d.cls, d.score, wd.camera,
+      d.valid & (d.score > cfg.track_thresh), rule=merge_rule,
+      cam_to_global_mat=world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
+  d = d.replace(valid=keep)
+  order = jnp.argsort(jnp.where(d.valid, -d.score, jnp.inf), stable=True)   # score order
+  wd = jax.tree.map(lambda x: x[order], wd.replace(dets=d))
+  d = wd.dets
+  costs = scene_costs(wd, tracks, frames, dt, cfg)
+  r2c = association.match(costs, cfg.matcher)
+  c2r = association.col_to_row(r2c, tracks.id.shape[0])
+  slots = tracking.lifecycle(tracks, d, r2c, c2r, cfg)
+  src = slots.src
+  pick = lambda det_value, old: tracking.take_where(slots.take, det_value[src], old)
+  coasted = tracks.location + tracks.velocity * dt
+  new = tracks.replace(
+      id=slots.id, cls=pick(d.cls, tracks.cls), score=pick(d.score, tracks.score),
+      age=slots.age, active=slots.active, attribute=pick(d.attribute, tracks.attribute),
+      location=pick(wd.location, coasted), velocity=pick(wd.velocity, tracks.velocity),
+      dim=pick(d.dim, tracks.dim), yaw=pick(wd.yaw, tracks.yaw), next_id=slots.next_id,
+      time=jnp.asarray(now, jnp.float32), pre_image=frames.image,
+      pre_cam_to_global=world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
+  report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
+  out = WorldOutput(id=new.id, score=new.score, cls=new.cls, attribute=new.attribute,
+                    location=new.location, dim=new.dim, yaw=new.yaw, velocity=new.velocity,
+                    age=new.age, valid=report & valid_sample)
+  new = jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks)
+  return new, out
+
+
+def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame, extra,
+         cfg: tracking.TrackConfig, merge_rule: str = 'center', return_detections: bool = False):
+  """pre_hm per camera -> detect_fn on all C cameras -> lift -> update, for one sample.
+
+  frames, extra: leaves [C,...]. Returns (tracks, WorldOutput), or (tracks, (WorldOutput,
+  Detections [C,K])) with return_detections (the per-camera detections, padding masked).
+  """
+  view = jax.vmap(camera_view, (None, None, 0, 0))(tracks, tracks.location,
+                                                   tracks.pre_cam_to_global, frames.calib)
+  input_hw = frames.image.shape[1:3]
+  pre_hm = jax.vmap(lambda v, t: tracking.render_pre_hm(v, t, input_hw, cfg.pre_thresh))(
+      view, frames.trans_input)
+  pre_image = jnp.where(tracks.time < 0, frames.image, tracks.pre_image)
+  dets = jax.vmap(detect_fn, (None, 0, 0, 0, 0))(params, frames, pre_hm, pre_image, extra)
+  dets = dets.replace(valid=dets.valid & frames.valid[:, None])
+  new, out = update(tracks, lift(dets, frames), frames, cfg, merge_rule)
+  return (new, (out, dets)) if return_detections else (new, out)
+
+
+def track_scene(detect_fn: tracking.DetectFn, params, scene: tracking.Scene,
+                cfg: tracking.TrackConfig, merge_rule: str = 'center',
+                return_detections: bool = False):
+  """Tracks one scene (all C cameras) as ONE lax.scan over its samples.
+
+  scene: tracking.Scene with leaves [C,T,...] (eval/track.py's layout; id_base unused).
+  Returns (final WorldTracks, WorldOutput [T,M]) or (..., (WorldOutput [T,M], Detections
+  [T,C,K])) with return_detections.
+  """
+  frames = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), scene.frames)      # [T,C,...]
+  extra = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), scene.extra)
+  c = frames.valid.shape[1]
+  tracks0 = init_world(cfg.num_slots, c, frames.image.shape[2:4])
+
+  def body(tracks, xs):
+    return step(detect_fn, params, tracks, xs[0], xs[1], cfg, merge_rule, return_detections)
+
+  return jax.lax.scan(body, tracks0, (frames, extra))
+
+
+def track_scenes(detect_fn: tracking.DetectFn, params, scenes: tracking.Scene,
+                 cfg: tracking.TrackConfig, merge_rule: str = 'center',
+                 return_detections: bool = False):
+  """track_scene vmapped over scenes: Scene leaves [S,C,T,...] -> WorldOutput [S,T,M]."""
+  one = lambda s: track_scene(detect_fn, params, s, cfg, merge_rule, return_detections)
+  return jax.vmap(one)(scenes)
+
+
+track_scenes_jit = jax.jit(track_scenes, static_argnums=0,
+                           static_argnames=('merge_rule', 'return_detections'))

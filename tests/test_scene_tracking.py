@@ -1,0 +1,253 @@
+"""Scene mode (cftrack_jax/scene_tracking.py): one world-frame tracker for all cameras.
+
+* One camera, no ego motion: scene mode and camera mode make the same matches, ids and boxes
+  (the world-frame projection of a track is the camera-mode track's own centre and box).
+* Hand-built hand-offs: an object driving from one camera's view into the next keeps its id; an
+  object in the overlap of two cameras is reported once per sample; a parked object passed by
+  the ego keeps its id; an object crossing the gap between two cameras' views keeps its id.
+* Noise-free ground truth over all six cameras, on the real six-camera fixture and on a
+  six-camera synthetic world, tracked by `cftrack track` in scene mode and scored by the devkit
+  against its whole ground truth.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import synthetic_small
+from cftrack_jax import file_detections
+from cftrack_jax import geometry
+from cftrack_jax import gt_detections
+from cftrack_jax import scene_tracking
+from cftrack_jax import tracking
+from cftrack_jax import types
+from cftrack_jax import world
+from cftrack_jax.data import synth
+from eval import evaluate
+from eval import track as track_lib
+
+FULL_WH = (1600, 900)
+INPUT_HW = (64, 112)
+K = 8
+CALIB = np.array([[1266.0, 0, 800, 0], [0, 1266.0, 450, 0], [0, 0, 1, 0]], np.float32)
+
+
+def _camera_to_ego(yaw_deg: float) -> np.ndarray:
+  """A level camera 1.5 m up, looking along ego heading yaw_deg (ego x forward, z up)."""
+  yaw = np.deg2rad(yaw_deg)
+  forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+  right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+  down = np.array([0.0, 0.0, -1.0])
+  m = np.eye(4)
+  m[:3, :3] = np.stack([right, down, forward], 1)   # columns: camera x, y, z in ego axes
+  m[:3, 3] = [0.0, 0.0, 1.5]
+  return m.astype(np.float32)
+
+
+def _frames(cam_to_ego, t: int, ego_x=None) -> types.Frame:
+  """T blank frames of one camera, 2 Hz; the ego drives along x by ego_x[f] (default still)."""
+  frames = []
+  for f in range(t):
+    ego = np.eye(4, dtype=np.float32)
+    ego[0, 3] = 0.0 if ego_x is None else ego_x[f]
+    frames.append(gt_detections.blank_frame(CALIB, cam_to_ego, ego, 0.5 * f, FULL_WH, INPUT_HW))
+  return jax.tree.map(lambda *a: np.stack(a), *frames)
+
+
+def _detections(frames: types.Frame, location_g, cls, score, velocity_g=None
+                ) -> types.Detections:
+  """Detections [T,K] of one camera of objects at global centres location_g [T,N,3]: centre,
+  box and depth as world.project_boxes gives them, true displacement, velocity velocity_g
+  [T,N,3] (default 0); objects not visible in the camera are not detected."""
+  t, n = location_g.shape[:2]
+  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)
+  dim = np.tile(np.array([1.5, 1.8, 4.5], np.float32), (t, n, 1))
+  yaw = np.zeros((t, n), np.float32)
+  velocity_g = np.zeros_like(location_g) if velocity_g is None else velocity_g
+  loc, rot_y, vel = world.world_to_camera(location_g, yaw, velocity_g, to_global[:, None])
+  proj = world.project_boxes(loc, dim, rot_y, CALIB, FULL_WH)
+  out = {name: np.zeros((t, K) + shape, dtype) for name, shape, dtype in (
+      ('score', (), np.float32), ('cls', (), np.int32), ('center', (2,), np.float32),
+      ('bbox', (4,), np.float32), ('tracking', (2,), np.float32), ('depth', (), np.float32),
+      ('dim', (3,), np.float32), ('rot_y', (), np.float32), ('velocity', (3,), np.float32),
+      ('attribute', (), np.int32), ('location', (3,), np.float32), ('valid', (), bool))}
+  for f in range(t):
+    slots = [i for i in np.argsort(-score) if proj.visible[f, i]]
+    for k, i in enumerate(slots):
+      prev = proj.center[max(f - 1, 0), i]
+      for name, value in (('score', score[i]), ('cls', cls[i]), ('center', proj.center[f, i]),
+                          ('bbox', proj.bbox[f, i]), ('tracking', prev - proj.center[f, i]),
+                          ('depth', proj.depth[f, i]), ('dim', dim[f, i]),
+                          ('rot_y', rot_y[f, i]), ('location', loc[f, i]), ('valid', True),
+                          ('velocity', vel[f, i]),
+                          ('attribute', -1)):
+        out[name][f, k] = value
+  return types.Detections(**out)
+
+
+@pytest.fixture(scope='module')
+def track_cfg():
+  return tracking.TrackConfig.from_config({}, num_slots=8, max_age=1, new_thresh=0.3,
+                                          track_thresh=0.1)
+
+
+def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
+  rng = np.random.default_rng(0)
+  t, n = 6, 5
+  start = np.stack([rng.uniform(-8, 8, n), rng.uniform(12, 40, n), np.full(n, 0.75)], -1)
+  step = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), np.zeros(n)], -1)
+  # Ego axes = global axes (identity pose): a front camera looks along global x.
+  location_g = (start[None] + np.arange(t)[:, None, None] * step[None])[..., [1, 0, 2]]
+  cam = _camera_to_ego(0.0)
+  frames = _frames(cam, t)
+  dets = _detections(frames, location_g.astype(np.float32), rng.integers(0, 2, n),
+                     rng.uniform(0.4, 1.0, n))
+  assert dets.valid.sum() > 3 * t
+  scene = tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0))
+  _, cam_out = tracking.track_scene_jit(file_detections.replay, None, scene, track_cfg)
+  many = jax.tree.map(lambda x: x[None], scene)                        # C = 1
+  _, world_out = jax.jit(scene_tracking.track_scene, static_argnums=0)(
+      file_detections.replay, None, many, track_cfg)
+  to_global = np.asarray(world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
+  for f in range(t):
+    a = np.asarray(cam_out.valid[f])
+    b = np.asarray(world_out.valid[f])
+    ids_a = sorted(np.asarray(cam_out.id[f])[a])
+    ids_b = sorted(np.asarray(world_out.id[f])[b])
+    assert ids_a == ids_b, f
+    loc_a = geometry.transform_points(to_global[f], np.asarray(cam_out.location[f])[a])
+    by_id = dict(zip(np.asarray(world_out.id[f])[b], np.asarray(world_out.location[f])[b]))
+    for i, loc in zip(np.asarray(cam_out.id[f])[a], loc_a):
+      np.testing.assert_allclose(by_id[i], loc, atol=1e-3)
+
+
+def _two_cameras(location_g, t, ego_x=None, yaws=(0.0, -60.0), velocity_g=None):
+  """Scene [C=2,T] of a front camera and one turned right, objects at location_g [T,N,3]."""
+  cams = []
+  for yaw in yaws:
+    frames = _frames(_camera_to_ego(yaw), t, ego_x)
+    n = location_g.shape[1]
+    dets = _detections(frames, location_g, np.zeros(n, np.int32), np.linspace(0.9, 0.8, n),
+                       velocity_g)
+    cams.append(tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0)))
+  return jax.tree.map(lambda *a: np.stack(a), *cams)
+
+
+def _run(scene, track_cfg):
+  return jax.jit(scene_tracking.track_scene, static_argnums=0)(
+      file_detections.replay, None, scene, track_cfg)[1]
+
+
+def test_object_driving_into_the_next_camera_keeps_its_id(track_cfg):
+  t = 8
+  # From straight ahead (bearing 0) to 60 degrees right at 15 m: through both views.
+  bearing = np.deg2rad(np.linspace(0, -60, t))
+  loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)[:, None]
+  scene = _two_cameras(loc.astype(np.float32), t)
+  seen = np.asarray(scene.extra.valid.any(-1))                          # [C,T]
+  assert seen[0, 0] and not seen[0, -1] and seen[1, -1] and not seen[1, 0]
+  out = _run(scene, track_cfg)
+  reported = np.asarray(out.valid)
+  assert reported.sum(1).tolist() == [1] * t                            # once per sample
+  assert set(np.asarray(out.id)[reported].tolist()) == {1}              # one id throughout
+
+
+def test_parked_object_passed_by_the_ego_keeps_its_id(track_cfg):
+  t = 8
+  ego_x = np.arange(t, dtype=np.float32) * 4.0                          # 8 m/s
+  loc = np.tile(np.array([16.0, -8.0, 0.75], np.float32), (t, 1, 1))    # parked, front right
+  scene = _two_cameras(loc, t, ego_x=ego_x)
+  seen = np.asarray(scene.extra.valid.any(-1))
+  assert seen[0].any() and seen[1].any()
+  out = _run(scene, track_cfg)
+  reported = np.asarray(out.valid)
+  frames_seen = seen.any(0)
+  assert (reported.sum(1) == frames_seen).all()
+  assert set(np.asarray(out.id)[reported].tolist()) == {1}
+
+
+def test_object_crossing_a_gap_between_cameras_keeps_its_id(track_cfg):
+  """Cameras 90 degrees apart see nothing between them (their views end at +-32 degrees): the
+  coasting track moves with its world velocity and the ground-plane gate takes it over."""
+  t = 10
+  bearing = np.deg2rad(np.linspace(0, -90, t))
+  loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)
+  vel = np.gradient(loc, 0.5, axis=0)
+  scene = _two_cameras(loc[:, None].astype(np.float32), t, yaws=(0.0, -90.0),
+                       velocity_g=vel[:, None].astype(np.float32))
+  seen = np.asarray(scene.extra.valid.any(-1)).any(0)
+  assert seen[0] and seen[-1] and not seen.all()                         # a gap of unseen samples
+  out = _run(scene, track_cfg.replace(max_age=3))
+  reported = np.asarray(out.valid)
+  assert (reported.sum(1) == seen).all()
+  assert set(np.asarray(out.id)[reported].tolist()) == {1}
+
+
+# ----------------------------------------------------------------------------- six cameras
+CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
+            'CAM_FRONT_LEFT')
+REAL6_DEFAULT = pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures' / (
+    'nuscenes_real_6cam')
+
+
+def _gt_scene_mode(root, out, tmp_path_factory):
+  """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
+  against the devkit's whole (unrestricted) ground truth."""
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
+  cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
+  cfg.data.cameras = CAMERAS6
+  cfg.track.mode = 'scene'
+  cfg.track.num_slots = 256
+  # The devkit interpolates its ground truth over the samples where an object has no point; a
+  # track coasts max_age samples at most: here longer than any such gap.
+  cfg.track.max_age = 50
+  track_lib.track(cfg, out, detections='gt', split='mini_val')
+  return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
+
+
+def test_real_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
+  root = pathlib.Path(os.environ.get('CFTRACK_NUSCENES_REAL_6CAM', REAL6_DEFAULT))
+  if not (root / 'v1.0-mini' / 'sample.json').exists():
+    pytest.fail(f'six-camera fixture not found at {root} (set CFTRACK_NUSCENES_REAL_6CAM)')
+  m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
+  # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). What remains here: objects
+  # hidden for 10+ samples that reappear side by side, and boxes no camera sees (recall).
+  assert m['amota'] > 0.98 and m['ids'] <= 10 and m['recall'] > 0.99
+
+
+def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
+  root = synth.write_dataset(tmp_path_factory.mktemp('synth6'), scenes=4, samples_per_scene=6,
+                             cameras=CAMERAS6)
+  m = _gt_scene_mode(root, tmp_path_factory.mktemp('synth6_out'), tmp_path_factory)
+  assert m['amota'] > 0.93 and m['ids'] <= 1
+
+
+def test_network_in_scene_mode(small_cfg_factory, tmp_path):
+  """The network as scene mode's detect_fn (vmapped over the cameras inside the scan), through
+  track_split and the export: untrained, with the thresholds lowered so that it reports."""
+  from cftrack_jax import inference  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
+  cfg = small_cfg_factory()
+  cfg.track.mode = 'scene'
+  cfg.track.track_thresh = cfg.track.new_thresh = cfg.track.pre_thresh = 0.0
+  seqs = track_lib.load_split(cfg, 'mini_val')
+  variables = network.init_variables(cfg, jax.random.PRNGKey(0))
+  # Untrained dims are <= 0, which decoding drops (CenterFusion's rule): start them at 2 m.
+  dim = variables['params']['primary']['dim']['conv1']
+  dim['bias'] = jnp.full_like(dim['bias'], 2.0)
+  dim['kernel'] = jnp.zeros_like(dim['kernel'])
+  results, _ = track_lib.track_split(cfg, seqs, inference.make_detect_fn(cfg), variables, 4)
+  [(groups, out, dets)] = results
+  assert isinstance(out, scene_tracking.WorldOutput) and out.valid.shape[:2] == (2, 7)
+  for s, [seq] in enumerate(groups):
+    assert not dets.valid[s, 0, seq.num_frames:].any()       # padding: nothing detected
+    assert not out.valid[s, seq.num_frames:].any() and out.valid[s, :seq.num_frames].any()
+  content = track_lib.results_dicts(results, seqs, ('tracking',))['tracking']['results']
+  assert sum(map(len, content.values())) > 0
