@@ -194,11 +194,11 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, frames: types.Frame, d
 
 
 def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame,
-           cfg: tracking.TrackConfig, merge_rule: str = 'center'
-           ) -> tuple[WorldTracks, WorldOutput]:
+           cfg: tracking.TrackConfig, merge_rule: str) -> tuple[WorldTracks, WorldOutput]:
   """One scene-mode step after detection: merge, associate, lifecycle, report.
 
-  frames: the sample's C frames; a sample whose first camera is padding (valid False) leaves
+  merge_rule: world.merge_duplicates' rule (cfg.track.merge). frames: the sample's C frames;
+  a sample whose first camera is padding (valid False) leaves
   the state unchanged and reports nothing. Detections must be sorted by descending score
   within each camera; they are ranked by score across cameras here.
   """
@@ -238,7 +238,7 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame,
 
 
 def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame, extra,
-         cfg: tracking.TrackConfig, merge_rule: str = 'center', return_detections: bool = False):
+         cfg: tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
   """pre_hm per camera -> detect_fn on all C cameras -> lift -> update, for one sample.
 
   frames, extra: leaves [C,...]. Returns (tracks, WorldOutput), or (tracks, (WorldOutput,
@@ -257,8 +257,7 @@ def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: type
 
 
 def track_scene(detect_fn: tracking.DetectFn, params, scene: tracking.Scene,
-                cfg: tracking.TrackConfig, merge_rule: str = 'center',
-                return_detections: bool = False):
+                cfg: tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
   """Tracks one scene (all C cameras) as ONE lax.scan over its samples.
 
   scene: tracking.Scene with leaves [C,T,...] (eval/track.py's layout; id_base unused).
@@ -277,8 +276,7 @@ def track_scene(detect_fn: tracking.DetectFn, params, scene: tracking.Scene,
 
 
 def track_scenes(detect_fn: tracking.DetectFn, params, scenes: tracking.Scene,
-                 cfg: tracking.TrackConfig, merge_rule: str = 'center',
-                 return_detections: bool = False):
+                 cfg: tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
   """track_scene vmapped over scenes: Scene leaves [S,C,T,...] -> WorldOutput [S,T,M]."""
   one = lambda s: track_scene(detect_fn, params, s, cfg, merge_rule, return_detections)
   return jax.vmap(one)(scenes)

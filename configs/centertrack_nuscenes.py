@@ -19,4 +19,5 @@ def get_config():
   a.pre_shift, a.pre_scale = 0.01, 0.05
   a.hm_disturb, a.lost_disturb, a.fp_disturb = 0.05, 0.4, 0.1
   c.track.track_thresh = 0.1         # CenterTrack's nuScenes test setting (new_thresh 0.3)
+  c.track.mode = 'camera'            # CenterTrack tracks each camera alone
   return c

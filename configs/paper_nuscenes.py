@@ -29,10 +29,10 @@ def track_config() -> ml_collections.ConfigDict:
   t.matcher = 'greedy'               # 'greedy' or 'hungarian'
   t.report_lost = False              # True: also report the coasting tracks
   t.learned_weights = True           # a run trained with loss.association: use its alpha..delta
-  # 'camera': one tracker per (scene, camera) in its image (CenterTrack, CenterFusion);
-  # 'scene': one world-frame tracker per scene over all its cameras (scene_tracking.py).
-  t.mode = 'camera'
-  t.merge = 'center'                 # scene mode's cross-camera duplicate rule (world.py)
+  # 'scene': one world-frame tracker per scene over all its cameras (scene_tracking.py);
+  # 'camera': one tracker per (scene, camera) in its image (CenterTrack, CenterFusion).
+  t.mode = 'scene'
+  t.merge = 'ray'                    # scene mode's cross-camera duplicate rule (world.py)
   return t
 
 

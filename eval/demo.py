@@ -56,6 +56,8 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   cfg.total_steps = total_steps
   cfg.train.max_minutes = minutes
   cfg = config_util.apply_overrides(cfg, list(overrides))
+  if len(cfg.data.cameras) > 1 and not any(o.startswith('--config.track.mode') for o in overrides):
+    cfg.track.mode = 'scene'   # several cameras: one world-frame tracker per scene
   print(f'[demo] training {cfg.total_steps} steps of configs/synthetic_small.py '
         f'(at most {minutes:g} minutes) in {work / "train"}')
   trainer.train(cfg, work / 'train', cftrack_task.make_task(cfg))

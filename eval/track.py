@@ -5,13 +5,17 @@
 
 Scenes are batched: every (scene, camera) sequence of the split is padded to the split's longest
 length T, the scenes are stacked [S, C, T] in groups of `--scenes-per-batch` (the last group is
-padded with invalid copies), and each group is ONE call of the jitted, vmapped
-`tracking.track_scenes` (one compilation for the whole split). Writes
+padded with invalid copies), and each group is ONE call of the jitted, vmapped tracker (one
+compilation for the whole split): `tracking.track_scenes` in camera mode (cfg.track.mode
+'camera', one tracker per (scene, camera)), `scene_tracking.track_scenes` in scene mode (one
+world-frame tracker per scene over all its cameras, the paper config's default). Writes
 
   R/tracking_results.json   nuScenes tracking submission (7 classes, ids unique per scene)
   R/detection_results.json  nuScenes detection submission (10 classes, the per-frame detections)
   R/timing.json             ms/frame: network, fusion, association (+ decode and state update),
-                            host I/O, and the compile time
+                            host I/O and the part of it hidden behind the device (the next
+                            scene batch is made while the device runs the current one), and
+                            the compile time
 
 `--detections gt` replays the ground truth that the devkit evaluates (`annotated_boxes`): the
 annotations of the 10 classes in each camera's view, read from the dataset without CenterFusion's
@@ -26,11 +30,13 @@ a track coasts through max_age frames at most).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
 import pathlib
 import sys
 import time
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +44,7 @@ import ml_collections
 import numpy as np
 from flax import traverse_util
 
+from configs import paper_nuscenes
 from configs import synthetic_small
 from cftrack_jax import association_loss
 from cftrack_jax import export
@@ -48,6 +55,7 @@ from cftrack_jax import scene_tracking
 from cftrack_jax import tracking
 from cftrack_jax import types
 from cftrack_jax.data import cache
+from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import pipeline
 from cftrack_jax.model import fusion
@@ -127,12 +135,13 @@ def group_scenes(seqs: list[pipeline.SequenceData], cameras) -> list[list[pipeli
   return groups
 
 
-def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
-                    ) -> list[pipeline.SequenceData]:
-  """The sequences with their ground truth read afresh from cfg.dataroot's annotations.
+def annotated_box_table(cfg, entries, t_max: int, nusc=None) -> dict[tuple[str, str], types.Boxes]:
+  """{(scene, camera): Boxes [t_max,O]}: the ground truth read afresh from cfg.dataroot's
+  annotations for entries (scene_name, camera, sample_tokens), padded to t_max frames.
 
-  Without the occlusion filter, and with O = the most boxes in any frame of the split when
-  that exceeds cfg.data.max_objs (so that none is cut). nusc: a loaded NuScenes (optional).
+  Without the occlusion filter, and with O = the most boxes in any frame of the entries when
+  that exceeds cfg.data.max_objs (so that none is cut; one O for a whole split, one compile).
+  Boxes only: no image is read. nusc: a loaded NuScenes (optional).
   """
   if nusc is None:
     nusc = nuscenes_reader.load_nuscenes(cfg.version, cfg.dataroot)
@@ -141,8 +150,8 @@ def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
     opts = nuscenes_reader.ReaderOptions.from_config(cfg.data, occlusion_filter=False,
                                                      max_objs=max_objs)
     reader = nuscenes_reader.Reader(nusc, opts)
-    rows = [[reader.read_boxes(tok, s.camera, s.scene_name) for tok in s.sample_tokens]
-            for s in seqs]
+    rows = [[reader.read_boxes(tok, camera, scene) for tok in tokens]
+            for scene, camera, tokens in entries]
     most = max(int(b.mask.sum()) + st['truncated_boxes'] for r in rows for b, st in r)
     return rows, most
 
@@ -152,12 +161,16 @@ def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
     max_objs = most
     rows, _ = read(max_objs)
   empty, _ = nuscenes_reader.pad_boxes({'cls': []}, max_objs)
-  out = []
-  for seq, seq_rows in zip(seqs, rows):
-    boxes = [b for b, _ in seq_rows]
-    boxes += [empty] * (seq.frames.valid.shape[0] - len(boxes))
-    out.append(dataclasses.replace(seq, boxes=_stack(boxes)))
-  return out
+  return {(scene, camera): _stack([b for b, _ in seq_rows] + [empty] * (t_max - len(seq_rows)))
+          for (scene, camera, _), seq_rows in zip(entries, rows)}
+
+
+def annotated_boxes(cfg, seqs: list[pipeline.SequenceData], nusc=None
+                    ) -> list[pipeline.SequenceData]:
+  """The sequences with their ground truth read afresh (annotated_box_table)."""
+  table = annotated_box_table(cfg, [(s.scene_name, s.camera, s.sample_tokens) for s in seqs],
+                              seqs[0].frames.valid.shape[0], nusc)
+  return [dataclasses.replace(s, boxes=table[s.scene_name, s.camera]) for s in seqs]
 
 
 def gt_extras(group: list[pipeline.SequenceData], index_base: int, lookback: int = 3,
@@ -237,67 +250,156 @@ def load_split(cfg, split: str, source=None) -> list[pipeline.SequenceData]:
   return seqs
 
 
+@dataclasses.dataclass
+class SplitScenes:
+  """The scenes of a split, read one scene batch at a time (only a batch's images in memory).
+
+  names: the scene names, sorted; tokens: every sample token of the split, in order;
+  load(names) -> the scene groups of those names ([SequenceData per camera, in cfg.data.cameras
+  order]), frames read (and the ground truth, for --detections gt).
+  """
+  names: list[str]
+  tokens: list[str]
+  load: Callable[[list[str]], list[list[pipeline.SequenceData]]]
+
+  @classmethod
+  def of(cls, seqs: list[pipeline.SequenceData], cameras) -> 'SplitScenes':
+    """Sequences already read, as a SplitScenes."""
+    groups = {g[0].scene_name: g for g in group_scenes(seqs, cameras)}
+    return cls(names=sorted(groups), tokens=list(dict.fromkeys(
+        t for g in groups.values() for t in g[0].sample_tokens)),
+               load=lambda names: [groups[n] for n in names])
+
+
+def split_scenes(cfg, split: str, source=None, with_gt: bool = False, nusc=None
+                 ) -> SplitScenes:
+  """`split` of the config's cache (converted if needed) or of `source`, read lazily.
+
+  From a cache only its index is read here (names, tokens, the longest sequence T that every
+  batch is padded to) and, with_gt, the ground-truth boxes of the whole split (no image: one
+  box count O for all batches); a batch's frames are read by `load`. A dataroot source is read
+  at once (pipeline.load_sequences has no index of it).
+  """
+  source = source or cache.ensure_cache(cfg, progress=False)
+  cameras = tuple(cfg.data.cameras)
+  if not (pathlib.Path(source) / convert.META).exists():
+    seqs = load_split(cfg, split, source)
+    return SplitScenes.of(annotated_boxes(cfg, seqs, nusc) if with_gt else seqs, cameras)
+  index = pipeline.cached_sequences(source, split, cameras, cfg.data)
+  if not index:
+    raise TrackError(f'split {split!r} selects no scene of {cfg.dataroot} ({cfg.version})')
+  t_max = max(len(s['frames']) for s in index)
+  tokens = {(s['scene_name'], s['camera']): [f['sample_token'] for f in s['frames']]
+            for s in index}
+  table = (annotated_box_table(cfg, [k + (v,) for k, v in tokens.items()], t_max, nusc)
+           if with_gt else None)
+
+  def load(names):
+    seqs = pipeline.load_sequences(source, cfg.version, split, cameras, cfg, t_max=t_max,
+                                   scenes=names)
+    if table is not None:
+      seqs = [dataclasses.replace(s, boxes=table[s.scene_name, s.camera]) for s in seqs]
+    groups = {g[0].scene_name: g for g in group_scenes(seqs, cameras)}
+    return [groups[n] for n in names]
+
+  return SplitScenes(names=sorted({s['scene_name'] for s in index}),
+                     tokens=list(dict.fromkeys(t for v in tokens.values() for t in v)),
+                     load=load)
+
+
+def light(seq: pipeline.SequenceData) -> pipeline.SequenceData:
+  """The sequence without its images and radar (what the export needs: poses, tokens)."""
+  return dataclasses.replace(seq, frames=seq.frames.replace(
+      image=None, pre_image=None, pc_dep=None, radar=None, radar_mask=None))
+
+
 def track_mode(cfg) -> str:
   """cfg.track.mode: 'camera' (one tracker per (scene, camera), CenterTrack's) or 'scene' (one
-  world-frame tracker per scene over all its cameras, cftrack_jax/scene_tracking.py)."""
+  world-frame tracker per scene over all its cameras, cftrack_jax/scene_tracking.py); a run of
+  before scene mode has no track.mode and tracked in camera mode."""
   mode = str(cfg.track.get('mode', 'camera'))
   if mode not in MODES:
     raise TrackError(f'cfg.track.mode must be one of {MODES}, got {mode!r}')
   return mode
 
 
-def track_split(cfg, seqs, detect_fn, params, scenes_per_batch: int, with_gt: bool = False,
+def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int, with_gt: bool = False,
                 extras=None, track_cfg=None):
-  """Runs the tracker over all sequences, `scenes_per_batch` scenes per jitted call.
+  """Runs the tracker over a split, `scenes_per_batch` scenes per jitted call.
 
   Args:
+    scenes: a SplitScenes (read batch by batch), or the split's SequenceData, all read.
     extras: per scene batch, a pytree with leaves [S,C,T,...] handed to detect_fn (e.g.
-      recorded Detections to replay); with_gt: build the ground-truth detector's inputs.
+      recorded Detections to replay): a list, or a function (groups of the batch, padded to
+      scenes_per_batch) -> pytree; with_gt: build the ground-truth detector's inputs.
     track_cfg: a tracking.TrackConfig (default: from cfg.track).
   Returns:
-    ([(scene groups, outputs, Detections [S,C,T,K])], {'compile_s', 'track_s'}); outputs:
-    tracking.FrameOutput [S,C,T,M] in camera mode, scene_tracking.WorldOutput [S,T,M] in scene
-    mode (cfg.track.mode).
+    ([(scene groups, outputs, Detections [S,C,T,K])], {'compile_s', 'track_s', 'batch_host_s',
+    'batch_host_hidden_s'}): the groups `light` (no images), the host time of reading and
+    making the scene batches and how much of it ran while the device tracked the previous batch
+    (a thread prefetches the next batch); outputs: tracking.FrameOutput [S,C,T,M] in camera
+    mode, scene_tracking.WorldOutput [S,T,M] in scene mode (cfg.track.mode).
   """
-  groups = group_scenes(seqs, tuple(cfg.data.cameras))
+  if not isinstance(scenes, SplitScenes):
+    scenes = SplitScenes.of(scenes, tuple(cfg.data.cameras))
   track_cfg = track_cfg or tracking.TrackConfig.from_config(cfg.track)
-  batches = split_batches(groups, scenes_per_batch)
+  batches = split_batches(scenes.names, scenes_per_batch)
+  size = len(batches[0][1])
   results, compile_s, run_s = [], 0.0, 0.0
   compiled = None
   mode = track_mode(cfg)
   if mode == 'scene':
     tracker = scene_tracking.track_scenes_jit
-    static = dict(merge_rule=str(cfg.track.get('merge', 'center')))
+    # A run of before scene mode has no track.merge: the paper config's rule.
+    static = dict(merge_rule=str(cfg.track.get('merge', paper_nuscenes.track_config().merge)))
   else:
     tracker, static = tracking.track_scenes_jit, {}
-  for b, (start, chunk) in enumerate(batches):
-    scenes = scene_batch(chunk, with_gt, len(batches[0][1]), lookback=track_cfg.max_age + 1,
-                         first=start, scene_mode=mode == 'scene')
-    if extras is not None:
-      scenes = scenes.replace(extra=extras[b])
+
+  def prepare(b: int):
+    """The host side of batch b (frames read, gt inputs, stacking, the transfer), timed."""
     t0 = time.perf_counter()
-    if compiled is None:  # one compilation for the whole split (all batches share one shape)
-      compiled = tracker.lower(detect_fn, params, scenes, track_cfg, return_detections=True,
-                               **static).compile()
-      compile_s = time.perf_counter() - t0
+    start, names = batches[b]
+    groups = scenes.load(names)
+    batch = scene_batch(groups, with_gt, size, lookback=track_cfg.max_age + 1, first=start,
+                        scene_mode=mode == 'scene')
+    if extras is not None:
+      batch = batch.replace(extra=extras(padded(groups, size)) if callable(extras)
+                            else extras[b])
+    light_groups = [[light(seq) for seq in g] for g in groups]
+    return jax.device_put(batch), light_groups, time.perf_counter() - t0
+
+  host_s = wait_s = 0.0
+  with concurrent.futures.ThreadPoolExecutor(1) as pool:
+    pending = pool.submit(prepare, 0)
+    for b in range(len(batches)):
       t0 = time.perf_counter()
-    _, (out, dets) = compiled(params, scenes, track_cfg)
-    out, dets = jax.device_get((out, dets))
-    if mode == 'scene':   # Detections [S,T,C,K] -> [S,C,T,K], as camera mode records them
-      dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), dets)
-    run_s += time.perf_counter() - t0
-    results.append((chunk, out, dets))
-  return results, dict(compile_s=compile_s, track_s=run_s)
+      batch, groups, prep_s = pending.result()
+      wait_s += time.perf_counter() - t0
+      host_s += prep_s
+      if b + 1 < len(batches):   # the next batch is read while the device runs this one
+        pending = pool.submit(prepare, b + 1)
+      t0 = time.perf_counter()
+      if compiled is None:  # one compilation for the whole split (all batches share one shape)
+        compiled = tracker.lower(detect_fn, params, batch, track_cfg, return_detections=True,
+                                 **static).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+      _, (out, dets) = compiled(params, batch, track_cfg)
+      out, dets = jax.device_get((out, dets))
+      if mode == 'scene':   # Detections [S,T,C,K] -> [S,C,T,K], as camera mode records them
+        dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), dets)
+      run_s += time.perf_counter() - t0
+      results.append((groups, out, dets))
+  return results, dict(compile_s=compile_s, track_s=run_s, batch_host_s=host_s,
+                       batch_host_hidden_s=max(host_s - wait_s, 0.0))
 
 
-def file_extras(results: dict, seqs, cfg, scenes_per_batch: int) -> list[types.Detections]:
-  """Per scene batch (as track_split makes them), a detections file's Detections [S,C,T,K]."""
-  batches = split_batches(group_scenes(seqs, tuple(cfg.data.cameras)), scenes_per_batch)
+def file_extras(results: dict, cfg) -> Callable[[list], types.Detections]:
+  """A detections file as track_split's extras: scene groups -> Detections [S,C,T,K]."""
   image_wh = (cfg.data.image_w, cfg.data.image_h)
   one = lambda seq: file_detections.sequence_detections(
       results, seq.frames, seq.sample_tokens, image_wh, int(cfg.decode.K))
-  return [_stack([_stack([one(seq) for seq in group])
-                  for group in padded(chunk, len(batches[0][1]))]) for _, chunk in batches]
+  return lambda groups: _stack([_stack([one(seq) for seq in group]) for group in groups])
 
 
 def network_share(cfg, variables, seqs, reps: int = 1) -> dict:
@@ -381,8 +483,8 @@ def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> No
     export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json', content)
 
 
-def detector(cfg, seqs, checkpoint: str | None, detections: str | None, noise: str,
-             scenes_per_batch: int):
+def detector(cfg, scenes: SplitScenes, checkpoint: str | None, detections: str | None,
+             noise: str):
   """(cfg, detect_fn, detector_params, extras) of the detections source of `cftrack track`.
 
   detector_params is detect_fn's first argument: the network's variables (--checkpoint; cfg
@@ -394,10 +496,9 @@ def detector(cfg, seqs, checkpoint: str | None, detections: str | None, noise: s
     return cfg, inference.make_detect_fn(cfg), variables, None
   if detections == 'gt':
     return cfg, gt_detections.detect, gt_detections.Noise.parse(noise), None
-  tokens = [t for s in seqs for t in s.sample_tokens]
-  results = file_detections.check_tokens(file_detections.load_results(detections), tokens,
-                                         detections)
-  return cfg, file_detections.replay, None, file_extras(results, seqs, cfg, scenes_per_batch)
+  results = file_detections.check_tokens(file_detections.load_results(detections),
+                                         scenes.tokens, detections)
+  return cfg, file_detections.replay, None, file_extras(results, cfg)
 
 
 def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = None,
@@ -413,22 +514,20 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
     raise TrackError('give exactly one of --checkpoint W and --detections gt|FILE.json')
   out_dir = pathlib.Path(out_dir)
   t0 = time.perf_counter()
-  seqs = load_split(cfg, split, source)
-  if detections == 'gt':
-    seqs = annotated_boxes(cfg, seqs, nusc)
+  scenes = split_scenes(cfg, split, source, with_gt=detections == 'gt', nusc=nusc)
   load_s = time.perf_counter() - t0
-  cfg, detect_fn, detector_params, extras = detector(cfg, seqs, checkpoint, detections, noise,
-                                                     scenes_per_batch)
-  results, timing = track_split(cfg, seqs, detect_fn, detector_params, scenes_per_batch,
+  cfg, detect_fn, detector_params, extras = detector(cfg, scenes, checkpoint, detections, noise)
+  results, timing = track_split(cfg, scenes, detect_fn, detector_params, scenes_per_batch,
                                 with_gt=detections == 'gt', extras=extras)
+  seqs = [seq for groups, _, _ in results for group in groups for seq in group]
   t0 = time.perf_counter()
   out_dir.mkdir(parents=True, exist_ok=True)   # only now: a run that fails leaves nothing
   write_results(results, seqs, out_dir)
   save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
   (out_dir / 'run.json').write_text(json.dumps(dict(
       config=cfg.to_dict(), checkpoint=checkpoint, detections=detections, noise=noise,
-      split=split, scenes_per_batch=scenes_per_batch,
-      scenes=sorted({s.scene_name for s in seqs})), indent=1, default=list) + '\n')
+      split=split, scenes_per_batch=scenes_per_batch, scenes=scenes.names), indent=1,
+      default=list) + '\n')
   io_s = load_s + time.perf_counter() - t0
   num_frames = sum(s.num_frames for s in seqs)
   per_frame = lambda sec: sec / max(num_frames, 1) * 1e3
@@ -436,9 +535,11 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
       frames=num_frames, sequences=len(seqs),
       padded_frames=sum(int(np.prod(d.valid.shape[:3])) for _, _, d in results),
       compile_s=timing['compile_s'], track_ms_per_frame=per_frame(timing['track_s']),
-      host_io_ms_per_frame=per_frame(io_s), device=str(jax.devices()[0]))
+      host_io_ms_per_frame=per_frame(io_s + timing['batch_host_s']),
+      host_hidden_ms_per_frame=per_frame(timing['batch_host_hidden_s']),
+      device=str(jax.devices()[0]))
   if checkpoint:
-    timing.update(network_share(cfg, detector_params, seqs))
+    timing.update(network_share(cfg, detector_params, scenes.load(scenes.names[:1])[0]))
     timing['association_ms_per_frame'] = max(
         timing['track_ms_per_frame'] - timing['network_ms_per_frame'], 0.0)
   else:

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 
@@ -112,8 +113,7 @@ def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
   scene = tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0))
   _, cam_out = tracking.track_scene_jit(file_detections.replay, None, scene, track_cfg)
   many = jax.tree.map(lambda x: x[None], scene)                        # C = 1
-  _, world_out = jax.jit(scene_tracking.track_scene, static_argnums=0)(
-      file_detections.replay, None, many, track_cfg)
+  _, world_out = _run_full(many, track_cfg)
   to_global = np.asarray(world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
   for f in range(t):
     a = np.asarray(cam_out.valid[f])
@@ -139,9 +139,14 @@ def _two_cameras(location_g, t, ego_x=None, yaws=(0.0, -60.0), velocity_g=None):
   return jax.tree.map(lambda *a: np.stack(a), *cams)
 
 
+def _run_full(scene, track_cfg):
+  """scene_tracking.track_scene of recorded detections (the paper config's merge rule)."""
+  track = functools.partial(scene_tracking.track_scene, file_detections.replay, merge_rule='ray')
+  return jax.jit(track)(None, scene, track_cfg)
+
+
 def _run(scene, track_cfg):
-  return jax.jit(scene_tracking.track_scene, static_argnums=0)(
-      file_detections.replay, None, scene, track_cfg)[1]
+  return _run_full(scene, track_cfg)[1]
 
 
 def test_object_driving_into_the_next_camera_keeps_its_id(track_cfg):
@@ -204,6 +209,7 @@ def _gt_scene_mode(root, out, tmp_path_factory):
   cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
   cfg.data.cameras = CAMERAS6
   cfg.track.mode = 'scene'
+  cfg.track.merge = 'center'   # exact duplicates (no noise): the class-aware centre distance
   cfg.track.num_slots = 256
   # The devkit interpolates its ground truth over the samples where an object has no point; a
   # track coasts max_age samples at most: here longer than any such gap.

@@ -315,21 +315,25 @@ def _records_from_dataroot(dataroot, version, split, cameras, data_cfg) -> list[
 
 
 def load_sequences(source, version: str, split: str | None, cameras: Sequence[str], cfg,
-                   t_max: int | None = None) -> list[SequenceData]:
+                   t_max: int | None = None, scenes: Sequence[str] | None = None
+                   ) -> list[SequenceData]:
   """Every (scene, camera) sequence of a split, ready for tracking / evaluation.
 
   Args:
     source: a convert cache folder, or a nuScenes dataroot (read directly, nothing written).
     version: the dataroot's table version (unused for a cache); split: devkit split or 'all';
-    cameras: channels; cfg: the experiment config; t_max: pad length (default: longest sequence).
+    cameras: channels; cfg: the experiment config; t_max: pad length (default: longest sequence);
+    scenes: only these scenes of the split (default: all), e.g. one scene batch at a time.
   """
   d = cfg.data
   geo = Geometry.from_config(d)
+  keep = (lambda name: True) if scenes is None else set(scenes).__contains__
   if (pathlib.Path(source) / convert.META).exists():
     seqs = [[convert.load_record(pathlib.Path(s['dir']) / f['file']) for f in s['frames']]
-            for s in cached_sequences(source, split, cameras, d)]
+            for s in cached_sequences(source, split, cameras, d) if keep(s['scene_name'])]
   else:
-    seqs = _records_from_dataroot(source, version, split, cameras, d)
+    seqs = [recs for recs in _records_from_dataroot(source, version, split, cameras, d)
+            if keep(recs[0]['scene_name'])]
   t_max = max((len(s) for s in seqs), default=0) if t_max is None else t_max
   out = []
   for recs in seqs:

@@ -16,6 +16,9 @@ Figures (flat, docs/design.md §12: a ratio against a reference measured in the 
   track_loop_ms: the Python loop of the jitted step over the same scene; track_scene_speedup.
   track_ms_per_frame. With a network detect_fn: detect_ms_per_frame and detect_share (the
   network's part of the scan's time, from the detect_fn jitted alone over the same frames).
+* Scene mode on six-camera samples (`bench_six_cameras`): the scene scan against the six
+  camera-mode scans with the small config's network, and scene mode's own work (lift, merge,
+  association, update, pre_hm) as a share of the network's time.
 Times are medians over `repeats` runs after a warm-up (compilation excluded).
 """
 
@@ -155,10 +158,77 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
   return out
 
 
+# The six nuScenes cameras' headings (deg, left positive) of the scene-mode benchmark's rig.
+RIG_YAWS = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)
+
+
+def _rig(scene: tracking.Scene, yaws=RIG_YAWS) -> tracking.Scene:
+  """One camera's Scene [T] as C level cameras 1.5 m up at headings `yaws` [C,T] (the same
+  images and ground truth: the timing, not the geometry, is measured)."""
+  cams = []
+  for yaw in np.deg2rad(yaws):
+    m = np.eye(4, dtype=np.float32)
+    forward, right = [np.cos(yaw), np.sin(yaw), 0.0], [np.sin(yaw), -np.cos(yaw), 0.0]
+    m[:3, :3] = np.stack([right, [0.0, 0.0, -1.0], forward], 1)
+    m[2, 3] = 1.5
+    t = scene.frames.valid.shape[0]
+    cams.append(scene.replace(frames=scene.frames.replace(cam_to_ego=np.tile(m, (t, 1, 1)))))
+  return jax.tree.map(lambda *a: np.stack(a), *cams)
+
+
+def bench_six_cameras(frames: int = 8, repeats: int = 3) -> dict:
+  """Scene mode against camera mode on six-camera samples, with the small config's network.
+
+  scene_mode_ms_per_sample: scene_tracking.track_scene (network on the six images, lift, merge,
+  association, update) per sample; camera_mode_ms_per_sample: the six (scene, camera) scans
+  of tracking.track_scenes on the same frames; network_ms_per_sample: the network (+ decode)
+  alone on the six frames; scene_association_ms_per_sample: scene mode replaying the recorded
+  detections (no network: lift + merge + association + update + pre_hm) and its share of the
+  network's time, scene_association_share.
+  """
+  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax import file_detections  # pylint: disable=g-import-not-at-top
+  from cftrack_jax import inference  # pylint: disable=g-import-not-at-top
+  from cftrack_jax import scene_tracking  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
+  cfg = synthetic_small.get_config()
+  hw = (cfg.data.input_h, cfg.data.input_w)
+  rig = _rig(synthetic_scene(frames, input_hw=hw))
+  rig = rig.replace(extra=None)
+  variables = network.init_variables(cfg, jax.random.PRNGKey(0))
+  head = variables['params']['primary']['dim']['conv1']   # dims > 0: decoding keeps the boxes
+  head['bias'] = jnp.full_like(head['bias'], 2.0)
+  detect = inference.make_detect_fn(cfg)
+  track_cfg = tracking.TrackConfig.from_config(cfg.track, track_thresh=0.0, new_thresh=0.0)
+  rig = jax.device_put(rig)
+  merge = str(cfg.track.merge)
+  scene_fn = jax.jit(lambda v, s: scene_tracking.track_scene(detect, v, s, track_cfg, merge,
+                                                             return_detections=True))
+  _, (_, dets) = scene_fn(variables, rig)
+  camera_fn = jax.jit(lambda v, s: tracking.track_scenes(detect, v, s, track_cfg))
+  net_fn = jax.jit(jax.vmap(jax.vmap(
+      lambda f: detect(variables, f, jnp.zeros(hw + (1,)), f.image, None))))
+  replay = rig.replace(extra=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), dets))  # [C,T,K]
+  replay_fn = jax.jit(lambda s: scene_tracking.track_scene(file_detections.replay, None, s,
+                                                           track_cfg, merge))
+  per = lambda ms: ms / frames
+  scene_ms = suite.median_ms(lambda: scene_fn(variables, rig), repeats)
+  camera_ms = suite.median_ms(lambda: camera_fn(variables, jax.tree.map(lambda x: x[None], rig)),
+                              repeats)
+  net_ms = suite.median_ms(lambda: net_fn(rig.frames), repeats)
+  assoc_ms = suite.median_ms(lambda: replay_fn(replay), repeats)
+  return {'six_cameras_frames': frames, 'scene_mode_ms_per_sample': per(scene_ms),
+          'camera_mode_ms_per_sample': per(camera_ms), 'network_ms_per_sample': per(net_ms),
+          'scene_association_ms_per_sample': per(assoc_ms),
+          'scene_association_share': assoc_ms / net_ms}
+
+
 def bench_track(frames: int = 64, scene_frames: int = 40, repeats: int = 20, detect_fn=None,
-                params=None) -> dict:
+                params=None, six_cameras: bool = True) -> dict:
   """All figures of `cftrack bench track` (see the module docstring)."""
   out = {'device': jax.devices()[0].platform}
   out.update(bench_association(frames, repeats))
   out.update(bench_scene(scene_frames, max(3, repeats // 4), detect_fn, params))
+  if six_cameras:
+    out.update(bench_six_cameras(repeats=max(3, repeats // 4)))
   return out
