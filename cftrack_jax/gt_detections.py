@@ -234,7 +234,7 @@ def last_seen(boxes_seq, lookback: int = 3) -> list[types.Boxes]:
   return out
 
 
-def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3
+def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3, sightings=None
                     ) -> list[list[types.Boxes]]:
   """last_seen for scene mode: where each camera's objects were at the previous sample, in
   that camera's previous image, wherever in the scene they were last seen.
@@ -248,18 +248,29 @@ def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3
   Args:
     boxes_seqs: [C] lists of T Boxes (NumPy, camera frames) of one scene's cameras.
     cam_to_global: [C,T,4,4] each camera's pose; calib: [C,3,4] intrinsics.
+    sightings: [C] lists of T Boxes where the objects are known to be (default boxes_seqs):
+      e.g. every annotation in view, also those not fed to the tracker, so that the
+      displacement of an object fed earlier but hidden at f-1 points to where it was then, as a
+      perfect head's. An object never fed within the look-back keeps NEW_SHIFT.
   Returns: [C] lists of T Boxes, mask True where a sighting was found.
   """
   to_global = np.asarray(cam_to_global, np.float64)
   c_n, t = len(boxes_seqs), len(boxes_seqs[0])
-  where_g = []   # per frame: {track_id: global centre}, from every camera
-  for f in range(t):
-    seen = {}
-    for c in range(c_n):
-      b = boxes_seqs[c][f]
-      loc = geometry.transform_points(to_global[c, f], np.asarray(b.location, np.float64))
-      seen.update({int(tid): loc[j] for j, tid in enumerate(b.track_id) if b.mask[j]})
-    where_g.append(seen)
+
+  def where(seqs) -> list[dict[int, np.ndarray]]:
+    """Per frame, {track_id: global centre} over every camera."""
+    out = []
+    for f in range(t):
+      seen = {}
+      for c in range(c_n):
+        b = seqs[c][f]
+        loc = geometry.transform_points(to_global[c, f], np.asarray(b.location, np.float64))
+        seen.update({int(tid): loc[j] for j, tid in enumerate(b.track_id) if b.mask[j]})
+      out.append(seen)
+    return out
+
+  fed = where(boxes_seqs)
+  known = fed if sightings is None else where(sightings)
   out = []
   for c in range(c_n):
     rows = []
@@ -268,10 +279,13 @@ def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3
       found = np.zeros_like(cur.mask)
       if f > 0 and cur.mask.any():   # (padding frames hold no box, and no pose)
         to_cam = np.linalg.inv(to_global[c, f - 1])
+        window = range(f - 1, max(f - lookback, 0) - 1, -1)
         for i, tid in enumerate(cur.track_id):
-          hit = next((where_g[g][int(tid)] for g in range(f - 1, max(f - lookback, 0) - 1, -1)
-                      if int(tid) in where_g[g]), None)
+          tid = int(tid)
+          # Only an object fed in the window has a track to point to (else NEW_SHIFT: new).
+          hit = next((fed[g][tid] for g in window if tid in fed[g]), None)
           if cur.mask[i] and hit is not None:
+            hit = known[f - 1].get(tid, hit)        # where it was at f-1, if known
             p = geometry.transform_points(to_cam, hit[None])[0]
             prev.center[i] = (geometry.project_to_image(p[None], np.asarray(calib[c]))[0]
                               if p[2] > 0.5 else NEW_SHIFT)

@@ -189,8 +189,11 @@ def gt_extras(group: list[pipeline.SequenceData], index_base: int, lookback: int
   if scene_mode:
     poses = np.stack([np.asarray(s.frames.ego_to_global, np.float64)
                       @ np.asarray(s.frames.cam_to_ego, np.float64) for s in group])
+    every = [[jax.tree.map(lambda x, f=f: np.asarray(x[f]), s.boxes) for f in range(t)]
+             for s in group]
     seen = gt_detections.scene_last_seen(frames, poses,
-                                         np.stack([s.frames.calib[0] for s in group]), lookback)
+                                         np.stack([s.frames.calib[0] for s in group]), lookback,
+                                         sightings=every)
   else:
     seen = [gt_detections.last_seen(f, lookback) for f in frames]
   return [gt_detections.GTInput(

@@ -421,8 +421,8 @@ def test_bad_detection_fields_are_named(gt, tokens):
   del box['detection_score']
   _check(data, 'detection', tokens, 'R/x.json: 3 problems',
          f"results[{token!r}][0].detection_name = 'tram': not one of the 10 detection classes",
-         f"[0].attribute_name = 'vehicle.flying': not one of",
-         f"[0].detection_score = '<missing>': missing field")
+         "[0].attribute_name = 'vehicle.flying': not one of",
+         "[0].detection_score = '<missing>': missing field")
 
 
 def test_too_many_boxes_and_bad_meta(gt, tokens):

@@ -225,7 +225,7 @@ def test_real_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
   m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
   # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). What remains here: objects
   # hidden for 10+ samples that reappear side by side, and boxes no camera sees (recall).
-  assert m['amota'] > 0.98 and m['ids'] <= 10 and m['recall'] > 0.99
+  assert m['amota'] > 0.99 and m['ids'] <= 8 and m['recall'] > 0.99
 
 
 def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
