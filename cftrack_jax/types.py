@@ -86,7 +86,7 @@ class Frame:
   pc_dep: [Ho,Wo,3] f32 pillar map (depth m, vx, vz; 0 = empty), CenterFusion's pc_dep.
   cam_to_ego: [4,4] f32 camera -> ego; ego_to_global: [4,4] f32 ego -> global (export recomputes
     the global frame in float64 on the host from the same matrices).
-  timestamp: [] f32 seconds since the first frame of the scene.
+  timestamp: [] f32 seconds since the first frame of its (scene, camera) sequence.
   valid: [] bool, False for padding frames.
   """
   image: jax.Array

@@ -104,7 +104,7 @@ def build_example(cur: dict, pre: dict, t0: int, geo: Geometry, rng: np.random.G
 
   Args:
     cur, pre: records from convert.load_record (this frame and the previous one).
-    t0: the scene's first timestamp (microseconds); geo: sizes.
+    t0: the first timestamp of the (scene, camera) sequence (microseconds); geo: sizes.
     rng: the example's generator, None = test time (no augmentation); aug: cfg.data.aug.
   """
   w, h = (int(v) for v in cur['image_size'])
