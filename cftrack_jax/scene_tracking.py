@@ -136,10 +136,15 @@ def camera_view(tracks: WorldTracks, location, cam_to_global, calib) -> types.Tr
       time=tracks.time)
 
 
-def lift(dets: types.Detections, frames: types.Frame) -> WorldDetections:
-  """Detections [C,K] of C cameras (camera frames) -> WorldDetections [C*K]."""
+# camera_view of every camera: (tracks, location [M,3], cam_to_global [C,4,4], calib [C,3,4])
+# -> types.TrackState with leaves [C,M,...].
+camera_views = jax.vmap(camera_view, (None, None, 0, 0))
+
+
+def lift(dets: types.Detections, to_global) -> WorldDetections:
+  """Detections [C,K] of C cameras (camera frames; to_global [C,4,4] their poses) ->
+  WorldDetections [C*K]."""
   c, k = dets.score.shape
-  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
   loc, yaw, vel = jax.vmap(world.camera_to_world)(dets.location, dets.rot_y, dets.velocity,
                                                   to_global)
   flat = lambda x: x.reshape((c * k,) + x.shape[2:])
@@ -148,20 +153,18 @@ def lift(dets: types.Detections, frames: types.Frame) -> WorldDetections:
                          velocity=flat(vel), yaw=flat(yaw))
 
 
-def scene_costs(wd: WorldDetections, tracks: WorldTracks, frames: types.Frame, dt,
-                cfg: tracking.TrackConfig) -> association.Costs:
+def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackState, predicted,
+                to_global, calib, cfg: tracking.TrackConfig) -> association.Costs:
   """CFTrack's cost, ego-motion compensated, between N lifted detections and M world tracks.
 
-  See the module docstring (step 4). Returns Costs [N,M]. One definition of the cost
+  See the module docstring (step 4). before: camera_views of the tracks at the previous sample
+  [C,M]; predicted: [M,3] the tracks moved to now by their velocity; to_global [C,4,4], calib
+  [C,3,4]: the cameras now. Returns Costs [N,M]. One definition of the cost
   (association.pair_costs) in two spaces: image pixels where the track projects into the
   detection's camera as it was at the previous sample, and the ground plane (metres scaled to
   pixels by f / z at the detection's depth) where it does not.
   """
-  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
-  predicted = tracks.location + tracks.velocity * dt
-  before = jax.vmap(camera_view, (None, None, 0, 0))(tracks, tracks.location,
-                                                     tracks.pre_cam_to_global, frames.calib)
-  now = jax.vmap(camera_view, (None, None, 0, 0))(tracks, predicted, to_global, frames.calib)
+  now = camera_views(tracks, predicted, to_global, calib)
   cam = wd.camera
   gather = lambda x: x[cam]                                                     # [C,M] -> [N,M]
   d = wd.dets
@@ -178,7 +181,7 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, frames: types.Frame, d
   image = association.pair_costs(det, trk, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
                                  radius=cfg.radius)
   # The ground plane: positions in metres scaled to the detection's pixels (f / z).
-  focal = frames.calib[cam, 0, 0]
+  focal = calib[cam, 0, 0]
   scale = (focal / jnp.maximum(d.depth, MIN_DEPTH))[:, None]                    # [N,1] px/m
   area = (scale * GROUND_GATE_M) ** 2
   ground = association.pair_costs(
@@ -193,13 +196,15 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, frames: types.Frame, d
                            pixel=pick(image.pixel, ground.pixel))
 
 
-def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame,
-           cfg: tracking.TrackConfig, merge_rule: str) -> tuple[WorldTracks, WorldOutput]:
+def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_global,
+           before: types.TrackState, cfg: tracking.TrackConfig, merge_rule: str
+           ) -> tuple[WorldTracks, WorldOutput]:
   """One scene-mode step after detection: merge, associate, lifecycle, report.
 
-  merge_rule: world.merge_duplicates' rule (cfg.track.merge). frames: the sample's C frames;
-  a sample whose first camera is padding (valid False) leaves
-  the state unchanged and reports nothing. Detections must be sorted by descending score
+  frames: the sample's C frames, to_global [C,4,4] their poses; a sample whose first camera is
+  padding (valid False) leaves the state unchanged and reports nothing. before: camera_views of
+  the tracks at the previous sample (step's, for its pre_hm). merge_rule:
+  world.merge_duplicates' rule (cfg.track.merge). Detections must be sorted by descending score
   within each camera; they are ranked by score across cameras here.
   """
   valid_sample = frames.valid[0]
@@ -209,26 +214,24 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame,
   d = wd.dets
   keep = world.merge_duplicates(
       wd.location, d.dim, wd.yaw, d.cls, d.score, wd.camera,
-      d.valid & (d.score > cfg.track_thresh), rule=merge_rule,
-      cam_to_global_mat=world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
+      d.valid & (d.score > cfg.track_thresh), rule=merge_rule, cam_to_global_mat=to_global)
   d = d.replace(valid=keep)
   order = jnp.argsort(jnp.where(d.valid, -d.score, jnp.inf), stable=True)   # score order
   wd = jax.tree.map(lambda x: x[order], wd.replace(dets=d))
   d = wd.dets
-  costs = scene_costs(wd, tracks, frames, dt, cfg)
+  predicted = tracks.location + tracks.velocity * dt   # also where a coasting track goes
+  costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
   slots = tracking.lifecycle(tracks, d, r2c, c2r, cfg)
   src = slots.src
   pick = lambda det_value, old: tracking.take_where(slots.take, det_value[src], old)
-  coasted = tracks.location + tracks.velocity * dt
   new = tracks.replace(
       id=slots.id, cls=pick(d.cls, tracks.cls), score=pick(d.score, tracks.score),
       age=slots.age, active=slots.active, attribute=pick(d.attribute, tracks.attribute),
-      location=pick(wd.location, coasted), velocity=pick(wd.velocity, tracks.velocity),
+      location=pick(wd.location, predicted), velocity=pick(wd.velocity, tracks.velocity),
       dim=pick(d.dim, tracks.dim), yaw=pick(wd.yaw, tracks.yaw), next_id=slots.next_id,
-      time=jnp.asarray(now, jnp.float32), pre_image=frames.image,
-      pre_cam_to_global=world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
+      time=jnp.asarray(now, jnp.float32), pre_image=frames.image, pre_cam_to_global=to_global)
   report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
   out = WorldOutput(id=new.id, score=new.score, cls=new.cls, attribute=new.attribute,
                     location=new.location, dim=new.dim, yaw=new.yaw, velocity=new.velocity,
@@ -244,15 +247,15 @@ def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: type
   frames, extra: leaves [C,...]. Returns (tracks, WorldOutput), or (tracks, (WorldOutput,
   Detections [C,K])) with return_detections (the per-camera detections, padding masked).
   """
-  view = jax.vmap(camera_view, (None, None, 0, 0))(tracks, tracks.location,
-                                                   tracks.pre_cam_to_global, frames.calib)
+  before = camera_views(tracks, tracks.location, tracks.pre_cam_to_global, frames.calib)
   input_hw = frames.image.shape[1:3]
   pre_hm = jax.vmap(lambda v, t: tracking.render_pre_hm(v, t, input_hw, cfg.pre_thresh))(
-      view, frames.trans_input)
+      before, frames.trans_input)
   pre_image = jnp.where(tracks.time < 0, frames.image, tracks.pre_image)
   dets = jax.vmap(detect_fn, (None, 0, 0, 0, 0))(params, frames, pre_hm, pre_image, extra)
   dets = dets.replace(valid=dets.valid & frames.valid[:, None])
-  new, out = update(tracks, lift(dets, frames), frames, cfg, merge_rule)
+  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
+  new, out = update(tracks, lift(dets, to_global), frames, to_global, before, cfg, merge_rule)
   return (new, (out, dets)) if return_detections else (new, out)
 
 

@@ -184,16 +184,15 @@ def gt_extras(group: list[pipeline.SequenceData], index_base: int, lookback: int
   the same camera (gt_detections.last_seen).
   """
   t = group[0].frames.valid.shape[0]
+  per_frame = lambda b: [jax.tree.map(lambda x, f=f: np.asarray(x[f]), b) for f in range(t)]
   boxes = [gt_detections.evaluated(seq.boxes) for seq in group]
-  frames = [[jax.tree.map(lambda x, f=f: np.asarray(x[f]), b) for f in range(t)] for b in boxes]
+  frames = [per_frame(b) for b in boxes]
   if scene_mode:
     poses = np.stack([np.asarray(s.frames.ego_to_global, np.float64)
                       @ np.asarray(s.frames.cam_to_ego, np.float64) for s in group])
-    every = [[jax.tree.map(lambda x, f=f: np.asarray(x[f]), s.boxes) for f in range(t)]
-             for s in group]
     seen = gt_detections.scene_last_seen(frames, poses,
                                          np.stack([s.frames.calib[0] for s in group]), lookback,
-                                         sightings=every)
+                                         sightings=[per_frame(s.boxes) for s in group])
   else:
     seen = [gt_detections.last_seen(f, lookback) for f in frames]
   return [gt_detections.GTInput(
@@ -244,13 +243,25 @@ def scene_batch(groups, with_gt: bool, pad_to: int, lookback: int = 3,
 
 
 # ----------------------------------------------------------------------------- tracking
+def _selects_some(found, cfg, split: str):
+  """found, unless it is empty (a TrackError: the split selects no scene)."""
+  if not found:
+    raise TrackError(f'split {split!r} selects no scene of {cfg.dataroot} ({cfg.version})')
+  return found
+
+
 def load_split(cfg, split: str, source=None) -> list[pipeline.SequenceData]:
   """Every (scene, camera) sequence of `split`, from the cache (converted if needed)."""
   source = source or cache.ensure_cache(cfg, progress=False)
-  seqs = pipeline.load_sequences(source, cfg.version, split, tuple(cfg.data.cameras), cfg)
-  if not seqs:
-    raise TrackError(f'split {split!r} selects no scene of {cfg.dataroot} ({cfg.version})')
-  return seqs
+  return _selects_some(
+      pipeline.load_sequences(source, cfg.version, split, tuple(cfg.data.cameras), cfg),
+      cfg, split)
+
+
+def _by_scene(seqs: list[pipeline.SequenceData], cameras, names) -> list[list]:
+  """The scene groups (group_scenes) of `names`, in that order."""
+  groups = {g[0].scene_name: g for g in group_scenes(seqs, cameras)}
+  return [groups[n] for n in names]
 
 
 @dataclasses.dataclass
@@ -268,10 +279,9 @@ class SplitScenes:
   @classmethod
   def of(cls, seqs: list[pipeline.SequenceData], cameras) -> 'SplitScenes':
     """Sequences already read, as a SplitScenes."""
-    groups = {g[0].scene_name: g for g in group_scenes(seqs, cameras)}
-    return cls(names=sorted(groups), tokens=list(dict.fromkeys(
-        t for g in groups.values() for t in g[0].sample_tokens)),
-               load=lambda names: [groups[n] for n in names])
+    return cls(names=sorted({s.scene_name for s in seqs}),
+               tokens=list(dict.fromkeys(t for s in seqs for t in s.sample_tokens)),
+               load=lambda names: _by_scene(seqs, cameras, names))
 
 
 def split_scenes(cfg, split: str, source=None, with_gt: bool = False, nusc=None
@@ -288,9 +298,7 @@ def split_scenes(cfg, split: str, source=None, with_gt: bool = False, nusc=None
   if not (pathlib.Path(source) / convert.META).exists():
     seqs = load_split(cfg, split, source)
     return SplitScenes.of(annotated_boxes(cfg, seqs, nusc) if with_gt else seqs, cameras)
-  index = pipeline.cached_sequences(source, split, cameras, cfg.data)
-  if not index:
-    raise TrackError(f'split {split!r} selects no scene of {cfg.dataroot} ({cfg.version})')
+  index = _selects_some(pipeline.cached_sequences(source, split, cameras, cfg.data), cfg, split)
   t_max = max(len(s['frames']) for s in index)
   tokens = {(s['scene_name'], s['camera']): [f['sample_token'] for f in s['frames']]
             for s in index}
@@ -298,12 +306,12 @@ def split_scenes(cfg, split: str, source=None, with_gt: bool = False, nusc=None
            if with_gt else None)
 
   def load(names):
+    wanted = set(names)
     seqs = pipeline.load_sequences(source, cfg.version, split, cameras, cfg, t_max=t_max,
-                                   scenes=names)
+                                   index=[s for s in index if s['scene_name'] in wanted])
     if table is not None:
       seqs = [dataclasses.replace(s, boxes=table[s.scene_name, s.camera]) for s in seqs]
-    groups = {g[0].scene_name: g for g in group_scenes(seqs, cameras)}
-    return [groups[n] for n in names]
+    return _by_scene(seqs, cameras, names)
 
   return SplitScenes(names=sorted({s['scene_name'] for s in index}),
                      tokens=list(dict.fromkeys(t for v in tokens.values() for t in v)),

@@ -31,24 +31,13 @@ from cftrack_jax import types
 from cftrack_jax import world
 from cftrack_jax.data import synth
 from eval import evaluate
+from eval.bench import track as bench_track
 from eval import track as track_lib
 
 FULL_WH = (1600, 900)
 INPUT_HW = (64, 112)
 K = 8
 CALIB = np.array([[1266.0, 0, 800, 0], [0, 1266.0, 450, 0], [0, 0, 1, 0]], np.float32)
-
-
-def _camera_to_ego(yaw_deg: float) -> np.ndarray:
-  """A level camera 1.5 m up, looking along ego heading yaw_deg (ego x forward, z up)."""
-  yaw = np.deg2rad(yaw_deg)
-  forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-  right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
-  down = np.array([0.0, 0.0, -1.0])
-  m = np.eye(4)
-  m[:3, :3] = np.stack([right, down, forward], 1)   # columns: camera x, y, z in ego axes
-  m[:3, 3] = [0.0, 0.0, 1.5]
-  return m.astype(np.float32)
 
 
 def _frames(cam_to_ego, t: int, ego_x=None) -> types.Frame:
@@ -105,7 +94,7 @@ def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
   step = np.stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), np.zeros(n)], -1)
   # Ego axes = global axes (identity pose): a front camera looks along global x.
   location_g = (start[None] + np.arange(t)[:, None, None] * step[None])[..., [1, 0, 2]]
-  cam = _camera_to_ego(0.0)
+  cam = bench_track.level_camera_to_ego(0.0)
   frames = _frames(cam, t)
   dets = _detections(frames, location_g.astype(np.float32), rng.integers(0, 2, n),
                      rng.uniform(0.4, 1.0, n))
@@ -131,7 +120,7 @@ def _two_cameras(location_g, t, ego_x=None, yaws=(0.0, -60.0), velocity_g=None):
   """Scene [C=2,T] of a front camera and one turned right, objects at location_g [T,N,3]."""
   cams = []
   for yaw in yaws:
-    frames = _frames(_camera_to_ego(yaw), t, ego_x)
+    frames = _frames(bench_track.level_camera_to_ego(yaw), t, ego_x)
     n = location_g.shape[1]
     dets = _detections(frames, location_g, np.zeros(n, np.int32), np.linspace(0.9, 0.8, n),
                        velocity_g)

@@ -315,7 +315,7 @@ def _records_from_dataroot(dataroot, version, split, cameras, data_cfg) -> list[
 
 
 def load_sequences(source, version: str, split: str | None, cameras: Sequence[str], cfg,
-                   t_max: int | None = None, scenes: Sequence[str] | None = None
+                   t_max: int | None = None, index: Sequence[dict] | None = None
                    ) -> list[SequenceData]:
   """Every (scene, camera) sequence of a split, ready for tracking / evaluation.
 
@@ -323,17 +323,17 @@ def load_sequences(source, version: str, split: str | None, cameras: Sequence[st
     source: a convert cache folder, or a nuScenes dataroot (read directly, nothing written).
     version: the dataroot's table version (unused for a cache); split: devkit split or 'all';
     cameras: channels; cfg: the experiment config; t_max: pad length (default: longest sequence);
-    scenes: only these scenes of the split (default: all), e.g. one scene batch at a time.
+    index: of a cache, the entries of `cached_sequences` to read (default: all of the split),
+      e.g. one scene batch at a time.
   """
   d = cfg.data
   geo = Geometry.from_config(d)
-  keep = (lambda name: True) if scenes is None else set(scenes).__contains__
   if (pathlib.Path(source) / convert.META).exists():
+    index = cached_sequences(source, split, cameras, d) if index is None else index
     seqs = [[convert.load_record(pathlib.Path(s['dir']) / f['file']) for f in s['frames']]
-            for s in cached_sequences(source, split, cameras, d) if keep(s['scene_name'])]
+            for s in index]
   else:
-    seqs = [recs for recs in _records_from_dataroot(source, version, split, cameras, d)
-            if keep(recs[0]['scene_name'])]
+    seqs = _records_from_dataroot(source, version, split, cameras, d)
   t_max = max((len(s) for s in seqs), default=0) if t_max is None else t_max
   out = []
   for recs in seqs:

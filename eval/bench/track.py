@@ -162,17 +162,23 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
 RIG_YAWS = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)
 
 
+def level_camera_to_ego(yaw_deg: float, height: float = 1.5) -> np.ndarray:
+  """[4,4] f32 cam_to_ego of a level camera `height` m up, looking along ego heading yaw_deg
+  (ego x forward, z up; camera x right, y down, z forward)."""
+  yaw = np.deg2rad(yaw_deg)
+  m = np.eye(4)
+  m[:3, :3] = np.stack([[np.sin(yaw), -np.cos(yaw), 0.0], [0.0, 0.0, -1.0],
+                        [np.cos(yaw), np.sin(yaw), 0.0]], 1)   # columns: camera x, y, z
+  m[2, 3] = height
+  return m.astype(np.float32)
+
+
 def _rig(scene: tracking.Scene, yaws=RIG_YAWS) -> tracking.Scene:
-  """One camera's Scene [T] as C level cameras 1.5 m up at headings `yaws` [C,T] (the same
-  images and ground truth: the timing, not the geometry, is measured)."""
-  cams = []
-  for yaw in np.deg2rad(yaws):
-    m = np.eye(4, dtype=np.float32)
-    forward, right = [np.cos(yaw), np.sin(yaw), 0.0], [np.sin(yaw), -np.cos(yaw), 0.0]
-    m[:3, :3] = np.stack([right, [0.0, 0.0, -1.0], forward], 1)
-    m[2, 3] = 1.5
-    t = scene.frames.valid.shape[0]
-    cams.append(scene.replace(frames=scene.frames.replace(cam_to_ego=np.tile(m, (t, 1, 1)))))
+  """One camera's Scene [T] as C level cameras at headings `yaws` [C,T] (the same images and
+  ground truth: the timing, not the geometry, is measured)."""
+  t = scene.frames.valid.shape[0]
+  cams = [scene.replace(frames=scene.frames.replace(
+      cam_to_ego=np.tile(level_camera_to_ego(yaw), (t, 1, 1)))) for yaw in yaws]
   return jax.tree.map(lambda *a: np.stack(a), *cams)
 
 
