@@ -24,6 +24,8 @@ _COMMANDS = {
     'viz': ('cftrack_jax.viz.cli', "draw one scene's tracks: camera + BEV frames and a video"),
     'bench': ('eval.bench.suite', 'benchmarks against the reference procedures'),
     'study': ('eval.studies', 'the studies behind the defaults (association weights)'),
+    'import': ('cftrack_jax.import_weights',
+               'import a CenterFusion / CenterTrack PyTorch checkpoint as a run folder'),
 }
 # cftrack study <name>: (module whose run(args) does the work, one-line help)
 _STUDIES = {
@@ -33,6 +35,8 @@ _STUDIES = {
                     'the five association variants on perturbed ground truth of each --root'),
     'learn-association': ('eval.studies.learn_association',
                           'learn alpha, beta, delta through the soft association'),
+    'radar-depth': ('eval.studies.radar_depth', "a trained network's depth error, primary head "
+                    'against the radar secondary head, for objects with and without radar'),
 }
 # The project's error types (module, class name): bad input, printed as one line. Only a class
 # whose module is imported can have been raised, so none is imported to catch it.
@@ -47,6 +51,7 @@ _ERRORS = (
     ('eval.track', 'TrackError'),
     ('eval.validate', 'ResultsError'),
     ('eval.bench.suite', 'BenchError'),
+    ('cftrack_jax.import_weights', 'WeightsError'),
 )
 
 
@@ -202,12 +207,32 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--pairs', type=int, default=c.learn_association.pairs, help='frame pairs')
   q.add_argument('--seed', type=int, default=c.learn_association.seed, help='data seed')
 
+  q = studies['radar-depth']
+  q.add_argument('--checkpoint', required=True, help='a training run folder (cftrack train)')
+  q.add_argument('--split', default='mini_val', help='devkit split')
+  q.add_argument('--dataroot', default=None, help="the run's own dataset unless given")
+  q.add_argument('--version', default=None, help="the run's own version unless given")
+  q.add_argument('--out', default='', help='also write the rows (JSON) here')
+
+
+def _add_import(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--checkpoint', required=True,
+                 help='a torch.save file: centerfusion_e60.pth, centernet_baseline_e170.pth, '
+                 'nuScenes_3Ddetection_e140.pth, nuScenes_3Dtracking.pth or a training '
+                 "script's model_*.pth")
+  p.add_argument('--config', required=True,
+                 help='configs/X.py describing the network to load it into')
+  p.add_argument('--out', required=True,
+                 help='the run folder to write (new or empty): for track --checkpoint and '
+                 'train --config.init_from')
+  p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.model.pre_hm=false).'
+
 
 _ADDERS = {'synth': _add_synth, 'convert': _add_convert, 'train': _add_train,
            'track': _add_track, 'eval': _add_eval, 'demo': _add_demo, 'viz': _add_viz,
-           'bench': _add_bench, 'study': _add_study}
+           'bench': _add_bench, 'study': _add_study, 'import': _add_import}
 # Subcommands that take free --config.key=value overrides after their flags.
-_OVERRIDES = ('train', 'track')
+_OVERRIDES = ('train', 'track', 'import')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -91,6 +91,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.dep_prior = 0.0                  # depth (m) the depth heads start at; 0 = zero bias (1 m)
 
   c.fusion = f = ml_collections.ConfigDict()
+  f.radar = True                     # False: pc_hm = 0, the secondary heads see no radar
   f.parity = False                   # True: reproduce CenterFusion's quirks exactly
   f.hm_to_box_ratio = 0.3
   f.frustum_expansion = 0.0

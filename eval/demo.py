@@ -22,6 +22,7 @@ from cftrack_jax import viz
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import synth
 from eval.studies import ablation
+from eval.studies import radar_depth
 from eval import evaluate
 from eval import track as track_lib
 from train import cftrack_task
@@ -77,6 +78,13 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   (results / 'metrics.json').write_text(json.dumps(metrics, indent=1) + '\n')
   print(ablation.format_table(table))
 
+  print('[demo] depth error of the primary head against the radar secondary head')
+  depth_rows = radar_depth.table(radar_depth.depth_errors(
+      run_cfg, track_lib.load_variables(str(work / 'train')), split))
+  metrics['radar_depth'] = depth_rows
+  (results / 'metrics.json').write_text(json.dumps(metrics, indent=1) + '\n')
+  print(radar_depth.format_table(depth_rows))
+
   scene = json.loads((results / 'run.json').read_text())['scenes'][0]
   pictures = viz.render_scene(nusc, results / 'tracking_results.json', scene,
                               work / 'pictures', fmt='gif')
@@ -89,8 +97,35 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   return out
 
 
+def summary(out: dict) -> str:
+  """The demo's result in a few plain sentences, for someone who has just run it."""
+  m, paths = out['metrics'], out['paths']
+  t, d = m['tracking'], m['detection']
+  log = (pathlib.Path(paths['workdir']) / 'train' / 'metrics.jsonl').read_text().splitlines()
+  steps = max([json.loads(line)['step'] for line in log if '"train"' in line] or [0])
+  rows = {r['group']: r for r in m.get('radar_depth', [])}
+  lines = [
+      f"What ran: configs/synthetic_small.py trained {steps} steps on the "
+      'training scenes, then tracked the held-out scenes (mini_val) with the tracker of the '
+      f"paper config; {out['minutes']:.1f} minutes in all.",
+      f"Detection (devkit DetectionEval): mAP {d['map']:.3f}, NDS {d['nds']:.3f}; mean "
+      f"translation error {d['mate']:.2f} m on the boxes that matched.",
+      f"Tracking (devkit TrackingEval): AMOTA {t['amota']:.3f}, MOTA {t['mota']:.3f}; "
+      f"{t['recall']:.0%} of the objects found, {t['ids']} identity switches.",
+  ]
+  radar = rows.get('with radar in the frustum')
+  if radar and radar['objects']:
+    lines.append(
+        f"Radar: for the {radar['objects']} objects a radar return can see, the depth error is "
+        f"{radar['primary_mean']:.2f} m from the camera alone and {radar['secondary_mean']:.2f} m "
+        'with the radar (the secondary head).')
+  lines.append(f"Pictures: {paths['pictures']} (camera frames with ids, bird's-eye view, "
+               f"{pathlib.Path(str(paths['video'])).name}); numbers: "
+               f"{paths['results']}/summary.md and metrics.json; loss curve: {paths['loss_curve']}.")
+  return '\n'.join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
   out = demo(args.workdir, args.minutes, args.dataroot, args.version)
-  print(f'[demo] done in {out["minutes"]:.1f} min. Everything is under {out["paths"]["workdir"]}:'
-        f' results/ (metrics.json, summary.md), train/ (loss_curve.png), pictures/')
+  print('\n[demo] done. In short:\n' + summary(out))
   return 0

@@ -35,6 +35,19 @@ def test_demo_end_to_end(synth_root, tmp_path, monkeypatch):
   assert out['paths']['video'].endswith('.gif')
   assert len(list((work / 'pictures' / 'frames').glob('*.png'))) > 0
   assert json.loads((work / 'demo.json').read_text())['paths']['workdir'] == str(work)
+  # The radar table: every object of mini_val once, split by radar and by distance band.
+  rows = {r['group']: r for r in metrics['radar_depth']}
+  n = rows['all objects']['objects']
+  assert n > 0 and rows['with radar in the frustum']['objects'] > 0
+  assert rows['with radar in the frustum']['objects'] + rows['without radar']['objects'] == n
+  assert sum(r['objects'] for g, r in rows.items() if g.endswith(' m, with radar') or
+             g.endswith(' m, without radar')) == n
+  assert rows['radar used at inference']['objects'] <= n
+  assert all(r['primary_mean'] >= 0 and r['secondary_mean'] >= 0 for r in rows.values()
+             if r['objects'])
+  text = demo.summary(out)
+  assert f"AMOTA {metrics['tracking']['amota']:.3f}" in text and 'mAP' in text
+  assert str(work / 'pictures') in text
   # Padding frames of the shorter scene: the network saw a zero image, nothing is recorded.
   run = json.loads((work / 'results' / 'run.json').read_text())
   lengths = [n['nbr_samples'] for n in json.loads(

@@ -97,6 +97,19 @@ def test_gt_fusion_paints_the_object(small):
   assert set(np.unique(np.asarray(infer['pc_hm'][..., 1]))) <= {0.0, 1.5}
 
 
+def test_radar_off_feeds_the_secondary_heads_zeros(small):
+  # config.fusion.radar = False, the camera-only ablation: the same variables, no radar painted
+  # even over the GT box; the primary heads do not change, the secondary heads do.
+  cfg, variables, inputs, boxes, (_, train, _) = small
+  off = cfg.copy_and_resolve_references()
+  off.fusion.radar = False
+  out, _ = network.CFTrackNet(off).apply(variables, **inputs, fusion_boxes=boxes, train=True,
+                                         mutable=['batch_stats'])
+  assert not np.any(out['pc_hm'])
+  np.testing.assert_allclose(out['hm'], train['hm'], rtol=1e-4, atol=1e-4)
+  assert np.abs(np.asarray(out['dep_sec']) - np.asarray(train['dep_sec'])).max() > 1e-3
+
+
 def test_train_mode_updates_batch_stats(small):
   _, variables, _, _, (_, _, updates) = small
   old = variables['batch_stats']['backbone']['base']['base_layer']['bn']['mean']

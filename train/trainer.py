@@ -323,7 +323,8 @@ def _resume_or_warm_start(ckpt, state: TrainState, data, config, workdir: pathli
   restored = ckpt.restore_latest(state)
   if restored is not None:
     try:
-      data.set_state(restored.data_state)
+      if restored.data_state is not None:   # None: written by `cftrack import`, no data yet
+        data.set_state(restored.data_state)
     except Exception as e:
       raise DataError(f'the train iterator refused the data state of checkpoint step '
                       f'{restored.step} in {workdir}: {type(e).__name__}: {e}') from e

@@ -4,7 +4,7 @@
       -> features [B,Ho,Wo,channels[2]] -> primary heads (hm, reg, wh, tracking, dep, rot, dim,
          amodel_offset)
       -> frustum fusion with pc_dep (GT boxes in training, the primary heads' top-K at inference)
-         -> pc_hm [B,Ho,Wo,3]
+         -> pc_hm [B,Ho,Wo,3] (zeros with config.fusion.radar = False: the camera-only ablation)
       -> secondary heads on concat(features, pc_hm) (dep_sec, rot_sec, velocity, nuscenes_att)
 
 All outputs are raw (no sigmoid), [B,Ho,Wo,C] float32, plus 'pc_hm'. No gradient flows through
@@ -64,7 +64,9 @@ class CFTrackNet(nn.Module):
     dep_prior = float(m.get('dep_prior', 0.0))
     out = heads.Heads(heads.primary_head_channels(self.config.data.num_classes), m.head_conv, 1,
                       dtype, dep_prior, name='primary')(feats)
-    if fusion_boxes is not None:
+    if not self.config.fusion.get('radar', True):   # the camera-only ablation
+      pc_hm = jnp.zeros(feats.shape[:3] + (3,), jnp.float32)
+    elif fusion_boxes is not None:
       pc_hm = fusion.fusion_pc_hm(pc_dep, calib, trans_output, self.config, boxes=fusion_boxes)
     else:
       pc_hm = fusion.fusion_pc_hm(pc_dep, calib, trans_output, self.config, outputs=out)
