@@ -8,7 +8,7 @@ export UV_PYTHON_DOWNLOADS := never
 unexport PYTHONDONTWRITEBYTECODE
 export UV_PYTHON := $(shell command -v python3)
 
-.PHONY: demo test test-all env clean
+.PHONY: demo test test-all env clean parity
 
 $(UV):
 	python3 -m pip install --quiet --disable-pip-version-check --target $(TOOLS) uv==$(UV_VERSION)
@@ -23,10 +23,17 @@ demo: env
 	.venv/bin/cftrack demo
 
 test: env
-	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not slow" tests
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not torch" tests
 
 test-all: env
-	.venv/bin/python -m pytest -q -n 2 --dist loadgroup tests
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not torch" tests
 
 clean:
 	rm -rf .venv .tools runs
+
+# The PyTorch checkpoint-import parity tests (tests/test_torch_parity.py). torch is not a project
+# dependency: the CPU wheel is installed into .venv on first use (pip's find-links hold it).
+parity: env
+	.venv/bin/python -c "import torch" 2>/dev/null || \
+	  python3 -m pip --python .venv/bin/python install torch==2.13.0
+	.venv/bin/python -m pytest -q -m torch tests/test_torch_parity.py

@@ -278,3 +278,20 @@ def test_distributed_settings_and_batch_split(monkeypatch):
   np.testing.assert_array_equal(batch['x'], np.arange(6.0).reshape(3, 2))
   with pytest.raises(ValueError, match=r"batch leaf \['x'\] has shape \(\)"):
     sharding.shard_batch({'x': np.float32(1)}, mesh)
+
+
+def test_a_failing_loss_curve_does_not_stop_training(tmp_path, monkeypatch, capsys):
+  # matplotlib once raised a RecursionError from its text layout 2000 steps into a run, which
+  # ended it: the picture is now skipped with a warning, the records are all kept.
+  def broken(*_):
+    raise RecursionError('maximum recursion depth exceeded in comparison')
+
+  monkeypatch.setattr(metrics, 'plot_loss_curve', broken)
+  reporter = metrics.Reporter(tmp_path, total_steps=2, initial_step=0)
+  reporter.write('train', 1, {'loss': 1.0})
+  reporter.plot()
+  reporter.write('train', 2, {'loss': 0.5})
+  reporter.close()
+  assert 'loss_curve.png not redrawn (RecursionError' in capsys.readouterr().err
+  assert [r['step'] for r in map(json.loads, (tmp_path / 'metrics.jsonl').read_text()
+                                 .splitlines())] == [1, 2]

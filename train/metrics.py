@@ -111,7 +111,13 @@ class Reporter:
   def plot(self) -> None:
     """Redraws W/loss_curve.png if anything was written since the last time."""
     if self.enabled and self._dirty:
-      plot_loss_curve(self.jsonl, self.png)
+      try:
+        plot_loss_curve(self.jsonl, self.png)
+      except Exception as e:  # pylint: disable=broad-except
+        # A picture is not worth a run: matplotlib has raised from deep inside its text layout
+        # (a RecursionError in mathtext's font fallback, once, 2000 steps into a run).
+        self.message(f'[train] warning: {self.png.name} not redrawn ({type(e).__name__}: '
+                     f'{str(e)[:200]}); training goes on, metrics.jsonl has every record')
       self._dirty = False
 
   def close(self) -> None:

@@ -1,4 +1,4 @@
-"""`cftrack bench data|model|track|train|eval [--json FILE] [--quick]`: one entry to the benchmarks.
+"""`cftrack bench NAME [--json FILE] [--quick]`: one entry to the benchmarks (the NAMEs below).
 
 Each benchmark lives in its own module and returns a flat dict of figures:
 
@@ -7,6 +7,8 @@ Each benchmark lives in its own module and returns a flat dict of figures:
   track  eval/bench/track.py  the jitted association and the scene scan vs CenterTrack's loop
   train  eval/bench/train.py  examples/s, compile time and peak memory of the jitted train step
   eval   eval/bench/evaluation.py   the devkit's sequential TrackingEval vs the per-class process pool
+  forward_vs_torch   eval/bench/torch_forward.py   our jitted forward vs PyTorch CenterFusion on the
+         same imported weights (needs torch; reports forward_vs_torch_skipped without it)
 
 This dispatcher adds what makes figures comparable across runs: the machine (CPU model, cores,
 the load average when the benchmark started, jax backend and device kind) and the flags. A ratio
@@ -42,6 +44,8 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
               {'frames': 16, 'scene_frames': 10, 'repeats': 4, 'quick': True}),
     'train': ('eval.bench.train', 'bench_train', {'quick': False}, {'quick': True}),
     'eval': ('eval.bench.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
+    'forward_vs_torch': ('eval.bench.torch_forward', 'bench_forward_vs_torch', {},
+                         {'input_wh': (256, 128), 'reps': 1, 'torch_reps': 1}),
 }
 
 
