@@ -35,6 +35,8 @@ _STUDIES = {
                     'the five association variants on perturbed ground truth of each --root'),
     'learn-association': ('eval.studies.learn_association',
                           'learn alpha, beta, delta through the soft association'),
+    'demo-curve': ('eval.studies.demo_curve', "mAP and AMOTA against training minutes of the "
+                   "demo's set-up (or a variant of it), one devkit score per checkpoint"),
     'radar-depth': ('eval.studies.radar_depth', "a trained network's depth error, primary head "
                     'against the radar secondary head, for objects with and without radar'),
 }
@@ -96,6 +98,8 @@ def _add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None
 def _add_track(p: argparse.ArgumentParser) -> None:
   src = p.add_mutually_exclusive_group(required=True)
   src.add_argument('--checkpoint', help='a cftrack train workdir (its config and latest weights)')
+  p.add_argument('--step', type=int, default=None,
+                 help="with --checkpoint: the checkpoint step to use (default: the latest)")
   src.add_argument('--detections',
                    help="'gt': perturbed ground truth; or a nuScenes detection results JSON")
   p.add_argument('--noise', default='',
@@ -164,7 +168,8 @@ def _add_study(p: argparse.ArgumentParser) -> None:
              for name, (_, help_text) in _STUDIES.items()}
   for name, q in studies.items():
     q.set_defaults(study_module=_STUDIES[name][0])
-    q.epilog = 'Defaults: configs/studies/association.py.'
+    if name in ('association', 'gt-ablation', 'learn-association'):
+      q.epilog = 'Defaults: configs/studies/association.py.'
 
   q = studies['association']
   q.add_argument('--synth', default=c.synth, help='synthetic dataroot (mini_train, mini_val)')
@@ -206,6 +211,14 @@ def _add_study(p: argparse.ArgumentParser) -> None:
                    default=c.learn_association.noise[key], help=f'noise std of {what}')
   q.add_argument('--pairs', type=int, default=c.learn_association.pairs, help='frame pairs')
   q.add_argument('--seed', type=int, default=c.learn_association.seed, help='data seed')
+
+  q = studies['demo-curve']
+  q.add_argument('--name', required=True, help='the run: WORKDIR/NAME')
+  q.add_argument('--workdir', default='runs/demo_curve', help='runs and the shared world')
+  q.add_argument('--steps', type=int, default=2400, help='training steps (lr drop at 2/3)')
+  q.add_argument('--every', type=int, default=600, help='steps between scored checkpoints')
+  q.add_argument('--override', action='append', default=[], metavar='KEY=VALUE',
+                 help='a config override, e.g. fusion.radar=False or data.input_w=320 (repeat)')
 
   q = studies['radar-depth']
   q.add_argument('--checkpoint', required=True, help='a training run folder (cftrack train)')

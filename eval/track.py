@@ -97,9 +97,9 @@ def run_config(checkpoint: str | None, config_path: str | None, overrides, datar
   return cfg
 
 
-def load_variables(workdir: str) -> dict:
-  """{'params', 'batch_stats'} of a training run's latest checkpoint."""
-  flat, _ = ckpt_lib.read_arrays(workdir, ('params', 'batch_stats'))
+def load_variables(workdir: str, step: int | None = None) -> dict:
+  """{'params', 'batch_stats'} of a training run's checkpoint `step` (default: the latest)."""
+  flat, _ = ckpt_lib.read_arrays(workdir, ('params', 'batch_stats'), step=step)
   return traverse_util.unflatten_dict({tuple(k.split('/')): v for k, v in flat.items()})
 
 
@@ -495,15 +495,16 @@ def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> No
 
 
 def detector(cfg, scenes: SplitScenes, checkpoint: str | None, detections: str | None,
-             noise: str):
+             noise: str, step: int | None = None):
   """(cfg, detect_fn, detector_params, extras) of the detections source of `cftrack track`.
 
   detector_params is detect_fn's first argument: the network's variables (--checkpoint; cfg
   then carries the run's learned association weights), a gt_detections.Noise (--detections
-  gt), or None (a detections file, whose Detections per scene batch are the extras).
+  gt), or None (a detections file, whose Detections per scene batch are the extras). step: the
+  checkpoint's step to use (default: its latest).
   """
   if checkpoint:
-    cfg, variables = use_learned_weights(cfg, load_variables(checkpoint))
+    cfg, variables = use_learned_weights(cfg, load_variables(checkpoint, step))
     return cfg, inference.make_detect_fn(cfg), variables, None
   if detections == 'gt':
     return cfg, gt_detections.detect, gt_detections.Noise.parse(noise), None
@@ -514,11 +515,12 @@ def detector(cfg, scenes: SplitScenes, checkpoint: str | None, detections: str |
 
 def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = None,
           noise: str = '', split: str = 'mini_val', scenes_per_batch: int = 4,
-          source=None, nusc=None) -> dict:
+          source=None, nusc=None, step: int | None = None) -> dict:
   """Tracks `split`, writes results, recorded detections and timing into out_dir.
 
   source: a cache or dataroot to read the frames from (default: the config's cache); nusc: a
-  loaded NuScenes of cfg.dataroot, used by --detections gt (default: loaded here).
+  loaded NuScenes of cfg.dataroot, used by --detections gt (default: loaded here); step: the
+  checkpoint's step (default: its latest).
   Returns timing.json's content.
   """
   if (checkpoint is None) == (detections is None):
@@ -527,7 +529,8 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   t0 = time.perf_counter()
   scenes = split_scenes(cfg, split, source, with_gt=detections == 'gt', nusc=nusc)
   load_s = time.perf_counter() - t0
-  cfg, detect_fn, detector_params, extras = detector(cfg, scenes, checkpoint, detections, noise)
+  cfg, detect_fn, detector_params, extras = detector(cfg, scenes, checkpoint, detections, noise,
+                                                     step)
   results, timing = track_split(cfg, scenes, detect_fn, detector_params, scenes_per_batch,
                                 with_gt=detections == 'gt', extras=extras)
   seqs = [seq for groups, _, _ in results for group in groups for seq in group]
@@ -565,7 +568,7 @@ def run(args: argparse.Namespace) -> int:
   try:
     cfg = run_config(args.checkpoint, args.config, args.overrides, args.dataroot, args.version)
     timing = track(cfg, args.out, args.checkpoint, args.detections, args.noise, args.split,
-                   args.scenes_per_batch)
+                   args.scenes_per_batch, step=args.step)
   except (TrackError, config_util.ConfigError, ckpt_lib.CheckpointError, ValueError) as e:
     if getattr(args, 'debug', False):
       raise

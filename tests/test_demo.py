@@ -7,10 +7,16 @@ checkpoint is then tracked, as a new user would, on another dataset with no extr
 
 import json
 
+import jax
+import numpy as np
+import pytest
+
 from cftrack_jax import cli
 from cftrack_jax.data import synth
 from eval import demo
 from eval import track as track_lib
+from eval.studies import demo_curve
+from train import checkpoint as ckpt_lib
 
 # A few steps only: an untrained network scores below the default thresholds, so the test
 # lowers them to export its (poor) detections; the devkit then evaluates a real submission.
@@ -69,3 +75,22 @@ def test_demo_end_to_end(synth_root, tmp_path, monkeypatch):
   results = json.loads((tmp_path / 'other_results' / 'tracking_results.json').read_text())
   assert set(results['results']) < tokens and len(results['results']) == 6   # scenes of 4 and 2
   assert sorted(str(p) for p in (work / 'cache').rglob('*')) == before   # the demo's, untouched
+
+
+def test_demo_curve_scores_every_checkpoint(synth_root, tmp_path):
+  overrides = tuple(o[len('--config.'):] for o in CI_OVERRIDES if 'checkpoint_every' not in o)
+  rows = demo_curve.curve(tmp_path, 'tiny', steps=4, every=2, dataroot=str(synth_root),
+                          overrides=overrides + ('train.log_every=1',))
+  assert [r['step'] for r in rows] == [2, 4]
+  assert 0 < rows[0]['train_minutes'] < rows[1]['train_minutes']
+  assert all(0.0 <= r['map'] <= 1.0 and 0.0 <= r['amota'] <= 1.0 for r in rows)
+  saved = json.loads((tmp_path / 'tiny' / 'curve.json').read_text())
+  assert saved['rows'] == rows and saved['overrides'][0] == 'batch_size=2'
+  # Each row is its own checkpoint's: track --step reads that one, and refuses a missing step.
+  assert json.loads((tmp_path / 'tiny' / 'results_2' / 'run.json').read_text())['scenes']
+  first = track_lib.load_variables(str(tmp_path / 'tiny' / 'train'), step=2)
+  last = track_lib.load_variables(str(tmp_path / 'tiny' / 'train'))
+  assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(first),
+                                                      jax.tree.leaves(last)))
+  with pytest.raises(ckpt_lib.CheckpointError, match=r'no checkpoint of step 7; it has steps'):
+    track_lib.load_variables(str(tmp_path / 'tiny' / 'train'), step=7)

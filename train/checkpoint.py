@@ -190,6 +190,9 @@ def read_arrays(workdir: str | os.PathLike, fields: tuple[str, ...] = ('params',
     step = mgr.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(f'{folder} holds no complete checkpoint')
+    if step not in mgr.all_steps():
+      raise CheckpointError(f'{folder} has no checkpoint of step {step}; it has steps '
+                            f'{sorted(mgr.all_steps())}')
     meta = mgr.item_metadata(step)['state']
     missing = [f for f in fields if f not in meta]
     if missing:

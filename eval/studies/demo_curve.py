@@ -1,0 +1,106 @@
+"""How far does the demo's training get, and how fast? mAP and AMOTA against training minutes.
+
+`cftrack study demo-curve --name NAME --steps S --every E [--override key=value ...]` trains the
+demo's set-up (configs/synthetic_small.py on the demo's synthetic world, or the same with the
+overrides: another resolution, width, radar off, ...) for S steps, keeping a checkpoint every E
+steps, then tracks and scores mini_val with the devkit at each of them:
+
+    step, train_minutes (the measured time of the training steps up to it), mAP, NDS, mATE,
+    AMOTA, recall, IDS
+
+into WORKDIR/NAME/curve.json (and a line per checkpoint on stdout). The learning rate drops at
+2/3 of S (the config's lr_steps), so a curve shows the whole schedule of an S-step run, not the
+early part of a longer one. The world is written once into WORKDIR/world and shared by every
+curve, as the demo's (10 scenes of about 20 key frames, CAM_FRONT, seed 0). A rerun resumes the
+training and re-scores every checkpoint. These are the runs behind the README's demo section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+from configs import synthetic_small
+from cftrack_jax.data import nuscenes_reader
+from cftrack_jax.data import synth
+from eval import evaluate
+from eval import track as track_lib
+from train import cftrack_task
+from train import config_util
+from train import trainer
+
+VERSION = 'v1.0-mini'
+
+
+def _world(workdir: pathlib.Path) -> pathlib.Path:
+  from eval import demo  # pylint: disable=g-import-not-at-top
+  data = workdir / 'world'
+  if not (data / VERSION / 'scene.json').exists():
+    synth.write_dataset(data, scenes=demo.SYNTH_SCENES, samples_per_scene=demo.SYNTH_SAMPLES,
+                        cameras=('CAM_FRONT',), seed=0)
+  return data
+
+
+def train_minutes(metrics_jsonl: pathlib.Path, batch_size: int) -> dict[int, float]:
+  """{step: minutes of training up to it}: each logged interval's steps x batch / its
+  examples_per_s (the steps' own time, without validation, checkpoints or a restart)."""
+  out, total, last = {}, 0.0, 0
+  for line in metrics_jsonl.read_text().splitlines():
+    rec = json.loads(line)
+    if rec.get('kind') == 'train' and rec.get('examples_per_s'):
+      total += (rec['step'] - last) * batch_size / rec['examples_per_s'] / 60.0
+      last = rec['step']
+      out[last] = total
+  return out
+
+
+def _score(cfg, run: pathlib.Path, step: int, data: pathlib.Path, nusc) -> dict:
+  """Tracks and evaluates mini_val with the checkpoint of `step`."""
+  run_cfg = track_lib.run_config(str(run / 'train'), None, (), str(data), VERSION)
+  out = run / f'results_{step}'
+  track_lib.track(run_cfg, out, checkpoint=str(run / 'train'), split=cfg.data.val_split,
+                  nusc=nusc, step=step)
+  m = evaluate.evaluate(out, data, VERSION, cfg.data.val_split, out_dir=out, nusc=nusc,
+                        render=False)
+  t, d = m['tracking'], m['detection']
+  return dict(map=d['map'], nds=d['nds'], mate=d['mate'], amota=t['amota'], recall=t['recall'],
+              ids=t['ids'])
+
+
+def curve(workdir, name: str, steps: int, every: int, overrides=(),
+          dataroot: str | None = None) -> list[dict]:
+  """Trains (or resumes) WORKDIR/NAME and scores each checkpoint; returns the rows.
+
+  dataroot: a synthetic world to use instead of WORKDIR/world (the tests' small one).
+  """
+  workdir = pathlib.Path(workdir)
+  data = pathlib.Path(dataroot) if dataroot else _world(workdir)
+  run = workdir / name
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(data), VERSION
+  cfg.cache_dir = str(workdir / 'cache')
+  cfg.total_steps = steps
+  cfg.train.max_minutes = 0.0
+  cfg.train.checkpoint_every = every
+  cfg.train.keep = steps // every + 1
+  cfg = config_util.apply_overrides(cfg, [f'--config.{o}' for o in overrides])
+  trainer.train(cfg, run / 'train', cftrack_task.make_task(cfg))
+  minutes = train_minutes(run / 'train' / 'metrics.jsonl', cfg.batch_size)
+  nusc = nuscenes_reader.load_nuscenes(VERSION, data)
+  rows = []
+  for step in range(every, steps + 1, every):
+    logged = [s for s in minutes if s <= step]
+    row = dict(step=step, train_minutes=minutes[max(logged)] if logged else None,
+               **_score(cfg, run, step, data, nusc))
+    rows.append(row)
+    print('[demo-curve]', json.dumps(row), flush=True)
+  (run / 'curve.json').write_text(json.dumps(dict(name=name, steps=steps, every=every,
+                                                  overrides=list(overrides), rows=rows),
+                                             indent=1) + '\n')
+  return rows
+
+
+def run(args: argparse.Namespace) -> int:
+  curve(args.workdir, args.name, args.steps, args.every, tuple(args.override))
+  return 0
