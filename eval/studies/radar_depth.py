@@ -47,8 +47,11 @@ def _centre_values(cfg, variables, batch) -> dict:
     flat = x.reshape(x.shape[0], -1, x.shape[-1])[..., 0]
     return jnp.take_along_axis(flat, targets.ind, axis=1)
 
+  scale = cfg.data.max_pc_dist if cfg.fusion.get('normalize_depth', True) else 1.0
+
   return dict(primary=output_depth(at_centre(out['dep'])),
               secondary=output_depth(at_centre(out['dep_sec'])),
+              radar_depth=at_centre(gt_pc_hm) * scale,
               gt=targets.dep[..., 0] / batch.aug_scale[:, None],
               radar=at_centre(gt_pc_hm) > 0, radar_used=at_centre(out['pc_hm']) > 0,
               mask=targets.mask > 0)
@@ -56,7 +59,8 @@ def _centre_values(cfg, variables, batch) -> dict:
 
 def depth_errors(cfg, variables: dict, split: str) -> dict[str, np.ndarray]:
   """Every ground-truth object of `split` (each frame of each sequence once): [N] arrays
-  primary, secondary, gt (m) and radar, radar_used (bool)."""
+  primary, secondary, radar_depth (the frustum's radar depth, 0 without), gt (m) and radar,
+  radar_used (bool)."""
   cfg = cfg.copy_and_resolve_references()
   a = cfg.data.aug
   a.hm_disturb = a.lost_disturb = a.fp_disturb = 0.0   # the previous frame's heatmap as it was
@@ -75,13 +79,16 @@ def depth_errors(cfg, variables: dict, split: str) -> dict[str, np.ndarray]:
 
 
 def _row(group: str, e: dict, sel: np.ndarray) -> dict:
+  with_radar = sel & e['radar']
   err = {h: np.abs(e[h][sel] - e['gt'][sel]) for h in ('primary', 'secondary')}
-  n = int(sel.sum())
-  stat = lambda f, h: float(f(err[h])) if n else float('nan')
-  return dict(group=group, objects=n,
+  err['radar_depth'] = np.abs(e['radar_depth'][with_radar] - e['gt'][with_radar])
+  stat = lambda f, h: float(f(err[h])) if err[h].size else float('nan')
+  return dict(group=group, objects=int(sel.sum()), with_radar=int(with_radar.sum()),
               primary_mean=stat(np.mean, 'primary'), primary_median=stat(np.median, 'primary'),
               secondary_mean=stat(np.mean, 'secondary'),
-              secondary_median=stat(np.median, 'secondary'))
+              secondary_median=stat(np.median, 'secondary'),
+              radar_mean=stat(np.mean, 'radar_depth'),
+              radar_median=stat(np.median, 'radar_depth'))
 
 
 def table(e: dict[str, np.ndarray]) -> list[dict]:
@@ -100,14 +107,18 @@ def table(e: dict[str, np.ndarray]) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-  """Markdown: per group, the mean (median) absolute depth error of each head."""
-  lines = ['| objects | n | primary `dep` (m) | secondary `dep_sec` (m) |', '|---|---|---|---|']
+  """Markdown: per group, the mean (median) absolute depth error of each head, and of the radar
+  depth itself where there is one."""
+  lines = ['| objects | n | primary `dep` (m) | secondary `dep_sec` (m) | the radar\'s depth (m) |',
+           '|---|---|---|---|---|']
   for r in rows:
     if r['objects']:
+      radar = (f"{r['radar_mean']:.2f} ({r['radar_median']:.2f})" if r['with_radar'] else '-')
       lines.append(f"| {r['group']} | {r['objects']} | {r['primary_mean']:.2f} "
                    f"({r['primary_median']:.2f}) | {r['secondary_mean']:.2f} "
-                   f"({r['secondary_median']:.2f}) |")
-  return '\n'.join(lines + ['', 'mean (median) absolute depth error at the objects\' centres'])
+                   f"({r['secondary_median']:.2f}) | {radar} |")
+  return '\n'.join(lines + ['', "mean (median) absolute depth error at the objects' centres; the "
+                             "radar's: the depth the frustum association paints, as it is"])
 
 
 def radar_depth(workdir, split: str, dataroot: str | None = None,
