@@ -36,4 +36,5 @@ clean:
 parity: env
 	.venv/bin/python -c "import torch" 2>/dev/null || \
 	  python3 -m pip --python .venv/bin/python install torch==2.13.0
+	.venv/bin/python -c "import torch; print('parity against torch', torch.__version__)"
 	.venv/bin/python -m pytest -q -m torch tests/test_torch_parity.py
