@@ -101,13 +101,16 @@ def summary(out: dict) -> str:
   """The demo's result in a few plain sentences, for someone who has just run it."""
   m, paths = out['metrics'], out['paths']
   t, d = m['tracking'], m['detection']
-  log = (pathlib.Path(paths['workdir']) / 'train' / 'metrics.jsonl').read_text().splitlines()
+  train_dir = pathlib.Path(paths['workdir']) / 'train'
+  log = (train_dir / 'metrics.jsonl').read_text().splitlines()
   steps = max([json.loads(line)['step'] for line in log if '"train"' in line] or [0])
+  tracker = json.loads((train_dir / 'config.json').read_text())['track']
   rows = {r['group']: r for r in m.get('radar_depth', [])}
   lines = [
       f"What ran: configs/synthetic_small.py trained {steps} steps on the "
-      'training scenes, then tracked the held-out scenes (mini_val) with the tracker of the '
-      f"paper config; {out['minutes']:.1f} minutes in all.",
+      'training scenes, then tracked the held-out scenes (mini_val) with the paper config\'s '
+      f"tracker ({tracker['mode']} mode, {tracker['num_slots']} track slots); "
+      f"{out['minutes']:.1f} minutes in all.",
       f"Detection (devkit DetectionEval): mAP {d['map']:.3f}, NDS {d['nds']:.3f}; mean "
       f"translation error {d['mate']:.2f} m on the boxes that matched.",
       f"Tracking (devkit TrackingEval): AMOTA {t['amota']:.3f}, MOTA {t['mota']:.3f}; "
