@@ -298,7 +298,8 @@ def _primary_stage_heads(sd: dict[str, np.ndarray], shapes: dict[str, Any], conf
 def _fresh_variables(config) -> dict[str, np.ndarray]:
   """The flattened init of `cftrack train` for this config (its init rng of config.seed)."""
   from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
-  init_rng, _ = jax.random.split(jax.random.PRNGKey(config.seed))
+  from train import trainer  # pylint: disable=g-import-not-at-top
+  init_rng, _ = trainer.run_rngs(config.seed)
   variables = network.init_variables(config, init_rng)
   return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(variables, sep='/').items()}
 
@@ -388,15 +389,13 @@ def train_state(variables: dict, config):
   """The TrainState `cftrack train` starts from (train/trainer.py create_train_state), holding
   `variables`: a fresh Adam state, step 0, the trainer's rng of config.seed; with
   config.loss.association > 0 the learned association weights at their init, as the task adds."""
-  from cftrack_jax import association_loss  # pylint: disable=g-import-not-at-top
+  from train import cftrack_task  # pylint: disable=g-import-not-at-top
   from train import state as state_lib  # pylint: disable=g-import-not-at-top
-  params = dict(variables['params'])
-  if float(config.loss.get('association', 0.0)):
-    params[association_loss.PARAMS_KEY] = {
-        'log_weights': association_loss.init_params(config.track)}
+  from train import trainer  # pylint: disable=g-import-not-at-top
+  params = cftrack_task.with_association_params(config, dict(variables['params']))
   tx = state_lib.make_optimizer(config.train.optimizer,
                                 state_lib.make_schedule(float(config.learning_rate), ()))
-  _, train_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+  _, train_rng = trainer.run_rngs(config.seed)
   # One compile for the Adam state, not one small one per parameter shape.
   create = jax.jit(lambda p, b, r: state_lib.TrainState.create(p, b, tx, r))
   return create(params, variables['batch_stats'], train_rng)

@@ -40,8 +40,8 @@ class Global:
   def __init__(self, module: str, name: str):
     self.module, self.name = module, name
 
-  def __call__(self, *args):   # pickle's save_reduce wants a callable
-    raise NotImplementedError
+  def __call__(self, *args):   # pickle's save_reduce wants a callable; only its name is written
+    raise TypeError(f'{self.module}.{self.name} is a name for the pickle writer, not a function')
 
 
 class Call:

@@ -44,6 +44,7 @@ from cftrack_jax.data import pipeline
 from cftrack_jax.model import network
 from eval import track as track_app
 from eval.bench import torch_centerfusion as tcf
+from eval.bench import torch_forward as torch_bench
 # pylint: enable=g-import-not-at-top,wrong-import-position
 
 pytestmark = pytest.mark.torch
@@ -103,15 +104,9 @@ def blobs(rng, shape, n=6) -> np.ndarray:
 
 def random_inputs(cfg, seed: int = 0) -> dict:
   """Random uint8 images, a blobby pre_hm, a dense random pillar map (half of the pixels,
-  1-100 m, |v| < 5 m/s) so that the frustum association finds radar for many objects."""
-  rng = np.random.default_rng(seed)
-  x = network.dummy_inputs(cfg, 1)
-  pc = rng.uniform([1, -5, -5], [100, 5, 5], x['pc_dep'].shape).astype(np.float32)
-  pc *= rng.random(x['pc_dep'].shape[:-1] + (1,)) < 0.5
-  x.update(image=jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8),
-           pre_image=jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8),
-           pre_hm=jnp.asarray(blobs(rng, x['pre_hm'].shape)), pc_dep=jnp.asarray(pc))
-  return x
+  1-100 m) so that the frustum association finds radar for many objects."""
+  return torch_bench.random_inputs(cfg, seed, radar_fraction=0.5, max_depth=100.0,
+                                   pre_hm=blobs)
 
 
 _FORWARDS = {}

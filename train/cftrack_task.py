@@ -56,17 +56,22 @@ def forward(config, variables, batch, rng, train: bool):
   return total, terms, new_stats
 
 
+def with_association_params(config, params: dict) -> dict:
+  """params plus the learned association weights at their init when config.loss.association
+  > 0 (the parameters the task trains beside the network's)."""
+  if not _assoc_weight(config):
+    return params
+  return {**params, association_loss.PARAMS_KEY: {
+      'log_weights': association_loss.init_params(config.track)}}
+
+
 def make_task(config) -> trainer.Task:
   """The Task that `cftrack train` runs for a CFTrack config."""
 
   def init(rng, example):
     variables = network.init_variables(config, rng, batch=1)
     del example
-    params = variables['params']
-    if _assoc_weight(config):
-      params = {**params, association_loss.PARAMS_KEY: {
-          'log_weights': association_loss.init_params(config.track)}}
-    return params, variables.get('batch_stats', {})
+    return with_association_params(config, variables['params']), variables.get('batch_stats', {})
 
   def loss_fn(params, batch_stats, batch, rng, train=True):
     total, terms, new_stats = forward(

@@ -239,11 +239,16 @@ def _programs(init, loss_fn, eval_fn, optimizer, learning_rate, boundaries, mesh
                   eval_step=make_eval_step(eval_fn, mesh) if eval_fn else None)
 
 
+def run_rngs(seed: int) -> tuple[jax.Array, jax.Array]:
+  """(init_rng, train_rng) of a run of `seed`: the model's init and the TrainState's rng."""
+  init_rng, train_rng = jax.random.split(jax.random.PRNGKey(seed))
+  return init_rng, train_rng
+
+
 def create_train_state(task: Task, tx: optax.GradientTransformation, seed: int,
                        example: Any, mesh: jax.sharding.Mesh, init=None) -> TrainState:
   """Initialises the model on `example` (per-host arrays) into a replicated TrainState."""
-  init_rng, train_rng = jax.random.split(jax.random.PRNGKey(seed))
-  return (init or make_init(task.init, tx, mesh))(init_rng, train_rng, example)
+  return (init or make_init(task.init, tx, mesh))(*run_rngs(seed), example)
 
 
 def run_length(config: ml_collections.ConfigDict, task: Task) -> tuple[int, float]:

@@ -57,27 +57,20 @@ def _config(node: str, input_wh: tuple[int, int]):
   return cfg
 
 
-def _inputs(cfg, seed: int) -> dict:
-  """Random uint8 images and pre_hm, a random pillar map on a fifth of the output pixels."""
+def random_inputs(cfg, seed: int, radar_fraction: float = 0.2, max_depth: float = 60.0,
+                  pre_hm=None) -> dict:
+  """network.dummy_inputs(cfg, 1) made random: uint8 images, a pillar map (depth 1..max_depth m,
+  |v| < 5 m/s) on `radar_fraction` of the output pixels, and pre_hm: uniform noise, or
+  pre_hm(rng, shape) -> [1,H,W,1] (the tests' blobs)."""
   rng = np.random.default_rng(seed)
   x = network.dummy_inputs(cfg, 1)
-  pc = rng.uniform([1, -5, -5], [60, 5, 5], x['pc_dep'].shape).astype(np.float32)
-  pc *= rng.random(x['pc_dep'].shape[:-1] + (1,)) < 0.2
-  x.update(image=jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8),
-           pre_image=jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8),
-           pre_hm=jnp.asarray(rng.random(x['pre_hm'].shape, np.float32)),
-           pc_dep=jnp.asarray(pc))
+  pc = rng.uniform([1, -5, -5], [max_depth, 5, 5], x['pc_dep'].shape).astype(np.float32)
+  pc *= rng.random(x['pc_dep'].shape[:-1] + (1,)) < radar_fraction
+  image = jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8)
+  pre_image = jnp.asarray(rng.integers(0, 256, x['image'].shape), jnp.uint8)
+  hm = (pre_hm or (lambda r, shape: r.random(shape, np.float32)))(rng, x['pre_hm'].shape)
+  x.update(image=image, pre_image=pre_image, pre_hm=jnp.asarray(hm), pc_dep=jnp.asarray(pc))
   return x
-
-
-def _median_ms(fn, reps: int) -> float:
-  fn()   # warm-up
-  times = []
-  for _ in range(reps):
-    t0 = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-  return 1e3 * float(np.median(times))
 
 
 def bench_node(node: str, input_wh: tuple[int, int], reps: int, torch_reps: int, seed: int,
@@ -95,7 +88,7 @@ def bench_node(node: str, input_wh: tuple[int, int], reps: int, torch_reps: int,
   if report.new or report.unused:
     raise RuntimeError(f'{PREFIX}: the import is not one to one:\n{report.summary()}')
   variables = jax.device_put(variables)
-  inputs = _inputs(cfg, seed)
+  inputs = random_inputs(cfg, seed)
   net = network.CFTrackNet(cfg)
   forward = jax.jit(lambda v, x: net.apply(v, **x))
   t0 = time.perf_counter()
@@ -117,7 +110,7 @@ def bench_node(node: str, input_wh: tuple[int, int], reps: int, torch_reps: int,
   torch_ms = {}
   for n in dict.fromkeys((threads, 1)):
     torch.set_num_threads(n)
-    torch_ms[n] = _median_ms(torch_forward, torch_reps)
+    torch_ms[n] = suite.median_ms(torch_forward, torch_reps)
   torch.set_num_threads(threads)
   best = min(torch_ms, key=torch_ms.get)
   err = max(float(np.abs(np.asarray(ours[k]) - v.numpy().transpose(0, 2, 3, 1)).max()
