@@ -116,12 +116,14 @@ def track_slots(tracks: types.TrackState, dt=0.0) -> Slots:
 
 
 def pair_costs(a: Slots, b: Slots, alpha, beta, delta, gate: str = 'area',
-               radius=0.0) -> Costs:
+               radius=0.0, max_cost=None) -> Costs:
   """The cost and the gates of every pair of `a` (detections) and `b` (tracks), elementwise.
 
   The one definition of the cost: `a` and `b` broadcast against each other ([K,1] and [1,M] for
   a matrix, [B,1] and [B,M] for one row of B frames). Terms whose weight is a literal 0 are
   skipped, so the pixel-only cost is exactly alpha times CenterTrack's squared distance.
+  max_cost: None, or [] the hard matchers' dustbin: a pair that costs more is not allowed (the
+  soft match's `unmatched_cost`, cfg.track.max_cost; inf allows every pair, as None does).
   """
   if gate not in GATES:
     raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
@@ -139,11 +141,13 @@ def pair_costs(a: Slots, b: Slots, alpha, beta, delta, gate: str = 'area',
     allowed &= (pixel <= a.area) & (pixel <= b.area)
   else:
     allowed &= pixel <= radius * radius
+  if max_cost is not None:
+    allowed &= cost <= max_cost
   return Costs(cost=jnp.asarray(cost), allowed=jnp.asarray(allowed), pixel=jnp.asarray(pixel))
 
 
 def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
-                   gate: str = 'area', radius: float = 0.0, dt=0.0) -> Costs:
+                   gate: str = 'area', radius: float = 0.0, dt=0.0, max_cost=None) -> Costs:
   """The cost matrix and the gate mask of one frame.
 
   Args:
@@ -153,11 +157,12 @@ def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta
     gate: 'area' (CenterTrack) or 'radius' (pixel distance <= radius, full-res px).
     radius: the radius gate's radius (full-res px).
     dt: [] seconds since the tracks were last updated (moves the track depth by vz * dt).
+    max_cost: None or [] the dustbin gate (`pair_costs`).
   Returns: Costs with [K,M] arrays.
   """
   a = jax.tree.map(lambda x: x[:, None], detection_slots(dets))
   b = jax.tree.map(lambda x: x[None, :], track_slots(tracks, dt))
-  return pair_costs(a, b, alpha, beta, delta, gate=gate, radius=radius)
+  return pair_costs(a, b, alpha, beta, delta, gate=gate, radius=radius, max_cost=max_cost)
 
 
 # ----------------------------------------------------------------------------- greedy
@@ -294,7 +299,7 @@ _greedy_sequential = _batch_native(_greedy_sequential_batched)
 
 
 def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
-                     gate: str = 'area', radius=0.0, dt=0.0) -> jax.Array:
+                     gate: str = 'area', radius=0.0, dt=0.0, max_cost=None) -> jax.Array:
   """`greedy_match(pairwise_costs(...), 'sequential')` without the [K,M] cost matrix.
 
   Each step of the row loop computes the cost of its one row against the M tracks (the same
@@ -303,18 +308,18 @@ def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, be
   """
   if gate not in GATES:
     raise ValueError(f'association gate must be one of {GATES}, got {gate!r}')
-  weights = (alpha, beta, delta, radius)
-  static = [w if isinstance(w, (int, float)) else None for w in weights]
-  traced = [jnp.asarray(w, jnp.float32) for w, s in zip(weights, static) if s is None]
+  weights = (alpha, beta, delta, radius, max_cost)
+  is_static = [w is None or isinstance(w, (int, float)) for w in weights]
+  traced = [jnp.asarray(w, jnp.float32) for w, s in zip(weights, is_static) if not s]
 
   def batched(det: Slots, trk: Slots, traced):
     it = iter(traced)
-    w = [s if s is not None else next(it)[:, None] for s in static]        # [B,1] if traced
+    w = [v if s else next(it)[:, None] for v, s in zip(weights, is_static)]  # [B,1] if traced
     rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1)[..., None], det)   # [K,B,1]
 
     def row_cost(i):
       a = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, keepdims=False), rows)
-      c = pair_costs(a, trk, w[0], w[1], w[2], gate=gate, radius=w[3])
+      c = pair_costs(a, trk, w[0], w[1], w[2], gate=gate, radius=w[3], max_cost=w[4])
       return jnp.where(c.allowed, c.cost, jnp.inf)
 
     b, k = det.valid.shape
@@ -407,15 +412,31 @@ def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhor
       keeps its gradient, where log(p + eps) would saturate).
   Returns: [K, M+1] probabilities (or their logs), column M = unmatched.
   """
-  k, m = costs.cost.shape
-  neg = jnp.asarray(-1e30, costs.cost.dtype)
-  logits = jnp.where(costs.allowed, -costs.cost / temperature, neg)
-  dust = -unmatched_cost / temperature
+  k = costs.cost.shape[0]
   if method == 'softmin':
+    logits, dust = _logits(costs, temperature, unmatched_cost)
     full = jnp.concatenate([logits, jnp.broadcast_to(dust, (k, 1))], axis=1)
     return jax.nn.log_softmax(full, axis=1) if log else jax.nn.softmax(full, axis=1)
   if method != 'sinkhorn':
     raise ValueError(f"soft_match method must be 'sinkhorn' or 'softmin', got {method!r}")
+  log_p = sinkhorn_log_plan(costs, temperature, unmatched_cost, num_iters)[:k]
+  return log_p if log else jnp.exp(log_p)
+
+
+def _logits(costs: Costs, temperature, unmatched_cost):
+  """(logits [K,M] with the gated pairs at -1e30, the dustbin's logit [])."""
+  neg = jnp.asarray(-1e30, costs.cost.dtype)
+  return (jnp.where(costs.allowed, -costs.cost / temperature, neg),
+          -unmatched_cost / temperature)
+
+
+def sinkhorn_log_plan(costs: Costs, temperature, unmatched_cost,
+                      num_iters: int = 50) -> jax.Array:
+  """[K+1, M+1] the log of soft_match's Sinkhorn plan with both dustbins: row K is the tracks'
+  dustbin (column j's mass there = the probability that track j takes no detection), column M
+  the detections'. Real rows and columns have mass 1, the dustbins the other side's count."""
+  k, m = costs.cost.shape
+  logits, dust = _logits(costs, temperature, unmatched_cost)
   z = jnp.concatenate([
       jnp.concatenate([logits, jnp.broadcast_to(dust, (k, 1))], axis=1),
       jnp.concatenate([jnp.broadcast_to(dust, (1, m)), jnp.zeros((1, 1), logits.dtype)], 1),
@@ -431,17 +452,17 @@ def soft_match(costs: Costs, temperature, unmatched_cost, method: str = 'sinkhor
     return (u, v), None
 
   (u, v), _ = jax.lax.scan(step, (jnp.zeros(k + 1), jnp.zeros(m + 1)), None, length=num_iters)
-  log_p = (z + u[:, None] + v[None, :])[:k]
-  return log_p if log else jnp.exp(log_p)
+  return z + u[:, None] + v[None, :]
 
 
 def associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, delta,
               gate: str = 'area', radius: float = 0.0, matcher: str = 'greedy',
-              dt=0.0) -> tuple[jax.Array, jax.Array]:
+              dt=0.0, max_cost=None) -> tuple[jax.Array, jax.Array]:
   """Hard association of one frame: (row_to_col [K] i32, col_to_row [M] i32), -1 = unmatched."""
+  kw = dict(gate=gate, radius=radius, dt=dt, max_cost=max_cost)
   if matcher == 'greedy' and _greedy_method('auto') == 'sequential':
-    r2c = greedy_associate(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
+    r2c = greedy_associate(dets, tracks, alpha, beta, delta, **kw)
   else:
-    costs = pairwise_costs(dets, tracks, alpha, beta, delta, gate=gate, radius=radius, dt=dt)
+    costs = pairwise_costs(dets, tracks, alpha, beta, delta, **kw)
     r2c = match(costs, matcher)
   return r2c, col_to_row(r2c, tracks.id.shape[0])

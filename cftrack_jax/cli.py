@@ -35,6 +35,9 @@ _STUDIES = {
                     'the five association variants on perturbed ground truth of each --root'),
     'learn-association': ('eval.studies.learn_association',
                           'learn alpha, beta, delta through the soft association'),
+    'clip-association': ('eval.studies.clip_association',
+                         'fit the association through the soft tracker on clips against frame '
+                         'pairs, scored in camera and scene mode'),
     'demo-curve': ('eval.studies.demo_curve', "mAP and AMOTA against training minutes of the "
                    "demo's set-up (or a variant of it), one devkit score per checkpoint"),
     'radar-depth': ('eval.studies.radar_depth', "a trained network's depth error, primary head "
@@ -168,7 +171,7 @@ def _add_study(p: argparse.ArgumentParser) -> None:
              for name, (_, help_text) in _STUDIES.items()}
   for name, q in studies.items():
     q.set_defaults(study_module=_STUDIES[name][0])
-    if name in ('association', 'gt-ablation', 'learn-association'):
+    if name in ('association', 'gt-ablation', 'learn-association', 'clip-association'):
       q.epilog = 'Defaults: configs/studies/association.py.'
 
   q = studies['association']
@@ -211,6 +214,24 @@ def _add_study(p: argparse.ArgumentParser) -> None:
                    default=c.learn_association.noise[key], help=f'noise std of {what}')
   q.add_argument('--pairs', type=int, default=c.learn_association.pairs, help='frame pairs')
   q.add_argument('--seed', type=int, default=c.learn_association.seed, help='data seed')
+
+  q = studies['clip-association']
+  ca = c.clip_association
+  q.add_argument('--synth', default=c.synth, help='six-camera synthetic dataroot (mini_train '
+                 'fits, mini_val scores), e.g. cftrack synth --cameras CAM_FRONT,...')
+  q.add_argument('--real', default='../shared/fixtures/nuscenes_real_6cam',
+                 help="real six-camera held-out dataroot ('' to skip)")
+  q.add_argument('--version', default=c.version, help='nuScenes version of both dataroots')
+  q.add_argument('--out', default='runs/study/clip_association.json',
+                 help='report JSON (and the same name .md)')
+  q.add_argument('--modes', type=_csv, default='camera,scene', help='tracker modes')
+  q.add_argument('--clip-frames', type=int, default=ca.clip_frames,
+                 help='frames per clip of the clip-trained fit')
+  q.add_argument('--steps', type=int, default=ca.steps, help='Adam steps per fit')
+  q.add_argument('--train-seeds', type=_numbers(int), default=_join(ca.train_seeds),
+                 help='noise seeds of the fitted data')
+  q.add_argument('--seeds', type=_numbers(int), default=_join(ca.seeds),
+                 help='noise seeds of the held-out tables')
 
   q = studies['demo-curve']
   q.add_argument('--name', required=True, help='the run: WORKDIR/NAME')

@@ -123,6 +123,16 @@ def true_displacement(boxes: types.Boxes, pre_boxes: types.Boxes) -> jax.Array:
 
 def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) -> types.Detections:
   """Perturbed ground truth of one frame: Detections with K = O + noise.num_fp_slots slots."""
+  return detect_labelled(noise, frame, pre_hm, pre_image, extra)[0]
+
+
+def detect_labelled(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput
+                    ) -> tuple[types.Detections, jax.Array]:
+  """`detect` and the true identity of each detection: (Detections [K], track_id [K] i32).
+
+  track_id is the box's `Boxes.track_id` (the scene's instance index) for a true box, -1 for a
+  false one: the labels of the clip loss (cftrack_jax/soft_tracking.py).
+  """
   del pre_hm, pre_image
   b = extra.boxes
   o, f = b.mask.shape[0], noise.num_fp_slots
@@ -174,8 +184,9 @@ def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) 
       attribute=jnp.where(has, b.attribute[donor], -1).astype(jnp.int32),
       location=geometry.unproject_2d_to_3d(fp_center, fp_depth, frame.calib), valid=fires)
   dets = jax.tree.map(lambda a, c: jnp.concatenate([a, c]).astype(a.dtype), true, false)
+  track_id = jnp.concatenate([b.track_id.astype(jnp.int32), jnp.full((f,), -1, jnp.int32)])
   order = jnp.argsort(jnp.where(dets.valid, -dets.score, jnp.inf), stable=True)
-  return jax.tree.map(lambda x: x[order], dets)
+  return jax.tree.map(lambda x: x[order], dets), track_id[order]
 
 
 # ----------------------------------------------------------------------------- host side

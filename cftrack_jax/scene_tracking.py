@@ -14,13 +14,13 @@ global frame (`WorldTracks`) and runs every camera of a sample in one step:
    (`scene_costs`): the pixel term compares its centre plus its displacement with the track's
    last world position projected into camera c as it was at the previous sample (the
    displacement head predicts image motion, ego motion included); the depth term compares its
-   depth with the track's position predicted to now by its own velocity, in camera c's frame
-   now; the velocity term compares global velocities. A track that does not project into
+   depth with the track's position predicted to now by its own velocity (`coast`), in camera
+   c's frame now; the velocity term compares global velocities. A track that does not project into
    camera c's previous image is gated by its ground-plane distance instead (`GROUND_GATE_M`),
    the distance scaled to pixels at the detection's depth (f / z) so that both kinds of pair
    rank in the same units. The matchers are association.match's.
 5. The lifecycle is camera mode's (tracking.lifecycle); coasting tracks move with their world
-   velocity.
+   velocity in the ground plane (`coast`).
 
 Ids are unique per scene with no camera blocks (one counter). The outputs (`WorldOutput`) are
 global boxes, one per object per sample, exported as they are (eval/track.py).
@@ -113,6 +113,16 @@ def init_world(num_slots: int, num_cameras: int, image_hw) -> WorldTracks:
       pre_cam_to_global=jnp.tile(jnp.eye(4, dtype=jnp.float32), (c, 1, 1)))
 
 
+def coast(location, velocity, dt) -> jax.Array:
+  """[M,3] global centres `location` [M,3] moved dt seconds by the ground-plane part of their
+  global velocity [M,3] (global x, y). Objects move on the ground: a vertical velocity (in
+  ground truth mostly the jitter of the annotated box heights, in a network's velocity head its
+  error) sinks or lifts a box that coasts many samples off the road (2.2 and 3 m over 10 and
+  11 samples for two parked cars of scene-0916); what it loses is the true climb of a car on a
+  slope over the few samples a track coasts."""
+  return location + velocity * jnp.asarray([1.0, 1.0, 0.0], location.dtype) * dt
+
+
 def image_wh(calib) -> jax.Array:
   """[...,2] the full-res image size (W, H) implied by a centred principal point (nuScenes)."""
   return 2.0 * calib[..., :2, 2]
@@ -158,8 +168,8 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackSta
   """CFTrack's cost, ego-motion compensated, between N lifted detections and M world tracks.
 
   See the module docstring (step 4). before: camera_views of the tracks at the previous sample
-  [C,M]; predicted: [M,3] the tracks moved to now by their velocity; to_global [C,4,4], calib
-  [C,3,4]: the cameras now. Returns Costs [N,M]. One definition of the cost
+  [C,M]; predicted: [M,3] the tracks moved to now by their velocity (coast); to_global
+  [C,4,4], calib [C,3,4]: the cameras now. Returns Costs [N,M]. One definition of the cost
   (association.pair_costs) in two spaces: image pixels where the track projects into the
   detection's camera as it was at the previous sample, and the ground plane (metres scaled to
   pixels by f / z at the detection's depth) where it does not.
@@ -179,7 +189,7 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackSta
   det = jax.tree.map(lambda x: x[:, None], det)
   in_view = gather(before.id >= 0)                                               # [N,M]
   image = association.pair_costs(det, trk, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
-                                 radius=cfg.radius)
+                                 radius=cfg.radius, max_cost=cfg.max_cost)
   # The ground plane: positions in metres scaled to the detection's pixels (f / z).
   focal = calib[cam, 0, 0]
   scale = (focal / jnp.maximum(d.depth, MIN_DEPTH))[:, None]                    # [N,1] px/m
@@ -189,7 +199,7 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackSta
                    area=area),
       trk._replace(x=scale * predicted[None, :, 0], y=scale * predicted[None, :, 1],
                    area=area),
-      cfg.alpha, cfg.beta, cfg.delta, gate='area')
+      cfg.alpha, cfg.beta, cfg.delta, gate='area', max_cost=cfg.max_cost)
   pick = lambda a, b: jnp.where(in_view, a, b)
   return association.Costs(cost=pick(image.cost, ground.cost),
                            allowed=pick(image.allowed, ground.allowed),
@@ -209,35 +219,61 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   """
   valid_sample = frames.valid[0]
   now = frames.timestamp[0]
-  first = tracks.time < 0
-  dt = jnp.where(first, 0.0, jnp.maximum(now - tracks.time, 0.0))
+  wd, _ = merged(wd, to_global, cfg, merge_rule)
   d = wd.dets
-  keep = world.merge_duplicates(
-      wd.location, d.dim, wd.yaw, d.cls, d.score, wd.camera,
-      d.valid & (d.score > cfg.track_thresh), rule=merge_rule, cam_to_global_mat=to_global)
-  d = d.replace(valid=keep)
-  order = jnp.argsort(jnp.where(d.valid, -d.score, jnp.inf), stable=True)   # score order
-  wd = jax.tree.map(lambda x: x[order], wd.replace(dets=d))
-  d = wd.dets
-  predicted = tracks.location + tracks.velocity * dt   # also where a coasting track goes
+  predicted = coast(tracks.location, tracks.velocity, elapsed(tracks, now))  # coasting goes too
   costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
   slots = tracking.lifecycle(tracks, d, r2c, c2r, cfg)
-  src = slots.src
-  pick = lambda det_value, old: tracking.take_where(slots.take, det_value[src], old)
-  new = tracks.replace(
+  pick = lambda det_value, old: tracking.take_where(slots.take, det_value[slots.src], old)
+  new = after(tracks, slots, wd, frames, to_global, location=pick(wd.location, predicted),
+              velocity=pick(wd.velocity, tracks.velocity))
+  new, out = jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), world_output(
+      new, valid_sample, cfg)
+  return new, out
+
+
+def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frames: types.Frame,
+          to_global, location, velocity) -> WorldTracks:
+  """The tracks after a sample's lifecycle `slots` (tracking.lifecycle over the merged `wd`):
+  each taking slot copies its detection's class, score, attribute, size and heading; location
+  and velocity [M,3] are given (the hard step's picks, the soft tracker's expectations)."""
+  d = wd.dets
+  pick = lambda det_value, old: tracking.take_where(slots.take, det_value[slots.src], old)
+  return tracks.replace(
       id=slots.id, cls=pick(d.cls, tracks.cls), score=pick(d.score, tracks.score),
       age=slots.age, active=slots.active, attribute=pick(d.attribute, tracks.attribute),
-      location=pick(wd.location, predicted), velocity=pick(wd.velocity, tracks.velocity),
-      dim=pick(d.dim, tracks.dim), yaw=pick(wd.yaw, tracks.yaw), next_id=slots.next_id,
-      time=jnp.asarray(now, jnp.float32), pre_image=frames.image, pre_cam_to_global=to_global)
-  report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
-  out = WorldOutput(id=new.id, score=new.score, cls=new.cls, attribute=new.attribute,
-                    location=new.location, dim=new.dim, yaw=new.yaw, velocity=new.velocity,
-                    age=new.age, valid=report & valid_sample)
-  new = jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks)
-  return new, out
+      location=location, velocity=velocity, dim=pick(d.dim, tracks.dim),
+      yaw=pick(wd.yaw, tracks.yaw), next_id=slots.next_id,
+      time=jnp.asarray(frames.timestamp[0], jnp.float32), pre_image=frames.image,
+      pre_cam_to_global=to_global)
+
+
+def elapsed(tracks: WorldTracks, now) -> jax.Array:
+  """[] seconds from the tracks' last update to `now` (0 before the first)."""
+  return jnp.where(tracks.time < 0, 0.0, jnp.maximum(now - tracks.time, 0.0))
+
+
+def merged(wd: WorldDetections, to_global, cfg: tracking.TrackConfig, merge_rule: str,
+           max_detections: int | None = None) -> tuple[WorldDetections, jax.Array]:
+  """(wd with cross-camera duplicates and detections at or below track_thresh invalid, in
+  descending score order, the order [N] i32 that sorted it); max_detections: keep the first N
+  only (None: all)."""
+  d = wd.dets
+  keep = world.merge_duplicates(
+      wd.location, d.dim, wd.yaw, d.cls, d.score, wd.camera,
+      d.valid & (d.score > cfg.track_thresh), rule=merge_rule, cam_to_global_mat=to_global)
+  order = jnp.argsort(jnp.where(keep, -d.score, jnp.inf), stable=True)[:max_detections]
+  return jax.tree.map(lambda x: x[order], wd.replace(dets=d.replace(valid=keep))), order
+
+
+def world_output(new: WorldTracks, sample_valid, cfg: tracking.TrackConfig) -> WorldOutput:
+  """The WorldOutput of the tracks after a sample (tracking.reported slots; none if not
+  sample_valid)."""
+  return WorldOutput(id=new.id, score=new.score, cls=new.cls, attribute=new.attribute,
+                     location=new.location, dim=new.dim, yaw=new.yaw, velocity=new.velocity,
+                     age=new.age, valid=tracking.reported(new, cfg) & sample_valid)
 
 
 def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame, extra,

@@ -63,6 +63,7 @@ class TrackConfig:
   alpha: jax.Array
   beta: jax.Array
   delta: jax.Array
+  max_cost: jax.Array
   num_slots: int = struct.field(pytree_node=False)
   gate: str = struct.field(pytree_node=False)
   radius: float = struct.field(pytree_node=False)
@@ -252,7 +253,8 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
   dt = jnp.where(first, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
   dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
   r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
-                                   radius=cfg.radius, matcher=cfg.matcher, dt=dt)
+                                   radius=cfg.radius, matcher=cfg.matcher, dt=dt,
+                                   max_cost=cfg.max_cost)
   slots = lifecycle(state, dets, r2c, c2r, cfg)
   from_det = jax.tree.map(lambda x: x[slots.src], dets)
   old = _propagate(state, frame.calib, dt) if cfg.propagate else state
@@ -267,13 +269,23 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
       rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
       age=slots.age, active=slots.active, next_id=slots.next_id,
       pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
-  report = (new.id >= 0) & ((new.age == 1) | cfg.report_lost) & (new.score > cfg.track_thresh)
-  out = FrameOutput(
+  return jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state), frame_output(
+      new, frame.valid, cfg)
+
+
+def reported(tracks, cfg: TrackConfig) -> jax.Array:
+  """[M] bool the slots a frame reports: live, matched or opened now (age 1; coasting ones too
+  with cfg.report_lost), score > track_thresh. tracks: any state with id, age, score."""
+  return ((tracks.id >= 0) & ((tracks.age == 1) | cfg.report_lost)
+          & (tracks.score > cfg.track_thresh))
+
+
+def frame_output(new: types.TrackState, frame_valid, cfg: TrackConfig) -> FrameOutput:
+  """The FrameOutput of the state after a frame (`reported` slots; none if not frame_valid)."""
+  return FrameOutput(
       id=new.id, score=new.score, cls=new.cls, location=new.location, dim=new.dim,
       rot_y=new.rot_y, velocity=new.velocity, attribute=new.attribute, center=new.center,
-      bbox=new.bbox, age=new.age, valid=report & frame.valid)
-  new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state)
-  return new, out
+      bbox=new.bbox, age=new.age, valid=reported(new, cfg) & frame_valid)
 
 
 # ----------------------------------------------------------------------------- scenes

@@ -19,6 +19,7 @@ def track_config() -> ml_collections.ConfigDict:
   t.alpha = 1.0                      # px^-2
   t.beta = 0.0                       # m^-2
   t.delta = 16.0                     # (m/s)^-2
+  t.max_cost = float('inf')          # a pair costlier than this never matches (inf: none)
   t.gate = 'area'                    # 'area' (CenterTrack) or 'radius'
   t.radius = 0.0                     # px, with gate 'radius'
   t.new_thresh = 0.3

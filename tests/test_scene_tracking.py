@@ -4,7 +4,9 @@
   (the world-frame projection of a track is the camera-mode track's own centre and box).
 * Hand-built hand-offs: an object driving from one camera's view into the next keeps its id; an
   object in the overlap of two cameras is reported once per sample; a parked object passed by
-  the ego keeps its id; an object crossing the gap between two cameras' views keeps its id.
+  the ego keeps its id; an object crossing the gap between two cameras' views keeps its id; a
+  parked object hidden for many samples whose velocity has a vertical part keeps its id (the
+  coasting track moves in the ground plane only).
 * Noise-free ground truth over all six cameras, on the real six-camera fixture and on a
   six-camera synthetic world, tracked by `cftrack track` in scene mode and scored by the devkit
   against its whole ground truth.
@@ -183,6 +185,33 @@ def test_object_crossing_a_gap_between_cameras_keeps_its_id(track_cfg):
   assert set(np.asarray(out.id)[reported].tolist()) == {1}
 
 
+def test_coasting_moves_in_the_ground_plane_only():
+  location = jnp.asarray([[1.0, 2.0, 0.5], [3.0, 4.0, 1.0]])
+  velocity = jnp.asarray([[0.5, -1.0, -0.6], [0.0, 0.0, 0.3]])
+  np.testing.assert_allclose(scene_tracking.coast(location, velocity, 2.0),
+                             [[2.0, 0.0, 0.5], [3.0, 4.0, 1.0]])
+
+
+def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
+  """A parked car whose velocity has a vertical part of -0.6 m/s (as the ground truth's of
+  scene-0916's parked cars, -0.5 and -0.77 m/s: the jitter of the annotated heights), hidden for
+  10 samples: coasting with it would sink the track 3 m under the road (~250 px at 15 m, past
+  the area gate, ~160 px) by the time the car is seen again; in the ground plane it waits where
+  it was."""
+  t = 15
+  loc = np.tile(np.array([15.0, 0.0, 0.75], np.float32), (t, 1, 1))
+  vel = np.tile(np.array([0.0, 0.0, -0.6], np.float32), (t, 1, 1))
+  scene = _two_cameras(loc, t, yaws=(0.0,), velocity_g=vel)
+  hidden = np.zeros(t, bool)
+  hidden[3:13] = True
+  scene = scene.replace(extra=scene.extra.replace(
+      valid=np.asarray(scene.extra.valid) & ~hidden[None, :, None]))
+  out = _run(scene, track_cfg.replace(max_age=12))
+  reported = np.asarray(out.valid)
+  assert (reported.sum(1) == ~hidden).all()
+  assert set(np.asarray(out.id)[reported].tolist()) == {1}
+
+
 # ----------------------------------------------------------------------------- six cameras
 CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
             'CAM_FRONT_LEFT')
@@ -190,7 +219,7 @@ REAL6_DEFAULT = pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 
     'nuscenes_real_6cam')
 
 
-def _gt_scene_mode(root, out, tmp_path_factory):
+def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy'):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
   against the devkit's whole (unrestricted) ground truth."""
   cfg = synthetic_small.get_config()
@@ -203,6 +232,7 @@ def _gt_scene_mode(root, out, tmp_path_factory):
   # The devkit interpolates its ground truth over the samples where an object has no point; a
   # track coasts max_age samples at most: here longer than any such gap.
   cfg.track.max_age = 50
+  cfg.track.matcher = matcher
   track_lib.track(cfg, out, detections='gt', split='mini_val')
   return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
 
@@ -212,9 +242,20 @@ def test_real_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
   if not (root / 'v1.0-mini' / 'sample.json').exists():
     pytest.fail(f'six-camera fixture not found at {root} (set CFTRACK_NUSCENES_REAL_6CAM)')
   m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
-  # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). What remains here: objects
-  # hidden for 10+ samples that reappear side by side, and boxes no camera sees (recall).
-  assert m['amota'] > 0.99 and m['ids'] <= 8 and m['recall'] > 0.99
+  # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). Coasting in the ground plane
+  # removed the 3 switches of two cars hidden 10 and 11 samples (their tracks had sunk 2.2 and
+  # 3 m with the annotations' vertical velocity). The greedy matcher (detections in score
+  # order) keeps 6, none a tracking error that a cost could fix at alpha 1, beta 0: three
+  # parked cars in a row along a camera ray (16.6, 21.2 and 23.5 m deep, their centres 1-9 px
+  # apart), two of them hidden one sample, where a higher-scored detection takes the
+  # neighbour's track 1.9 px away before the neighbour's own detection (0.5 px) comes; a new
+  # pedestrian taking a neighbour's track 1.8 m away through the ground-plane gate before that
+  # neighbour's own detection (0 m); a pedestrian merged away at sample 0 by the 'center' rule
+  # (0.6 m from one seen by two cameras) that then takes that one's track (30 px against 0 px).
+  assert m['amota'] > 0.99 and m['ids'] <= 6 and m['recall'] > 0.99
+  # The optimal assignment resolves all of them: no id switch.
+  m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6_h'), tmp_path_factory, 'hungarian')
+  assert m['amota'] > 0.99 and m['ids'] == 0 and m['recall'] > 0.99
 
 
 def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):

@@ -60,4 +60,18 @@ def get_config() -> ml_collections.ConfigDict:
   la.noise = ml_collections.ConfigDict(dict(center_px=4.0, disp_px=2.0, depth_m=1.5, vel_mps=0.5))
   la.pairs = 256
   la.seed = 0
+
+  # `cftrack study clip-association` (eval/studies/clip_association.py): the association
+  # parameters fitted through the soft tracker on clips of synthetic mini_train against frame
+  # pairs, scored in camera and scene mode with the paper config's tracker (`track`).
+  c.clip_association = ca = ml_collections.ConfigDict()
+  ca.clip_frames = 8             # frames per clip of the clip-trained fit (pairs: 2)
+  ca.steps = 150                 # Adam steps of each fit (full batch)
+  ca.lr = 0.05
+  ca.train_seeds = (100,)        # noise seeds of the fitted data (the evaluation's: `seeds`)
+  ca.seeds = (0, 1, 2)
+  ca.merge = 'ray'               # scene mode's duplicate rule
+  ca.max_detections = 128        # scene mode: merged detections per sample in the soft plan
+  ca.num_slots = ml_collections.ConfigDict(dict(camera=64, scene=128))
+  ca.track = paper_nuscenes.track_config()
   return c

@@ -48,6 +48,7 @@ import numpy as np
 from configs import synthetic_small
 from configs.studies import association as study_config
 from cftrack_jax import gt_detections
+from cftrack_jax import scene_tracking
 from cftrack_jax import tracking
 from cftrack_jax.data import nuscenes_reader
 from eval import evaluate
@@ -76,7 +77,7 @@ class EvalSet:
   groups: list
   restrict: set
   gt: evaluate.TrackingGroundTruth
-  scenes: dict = dataclasses.field(default_factory=dict)   # lookback -> scene_batch (memo)
+  scenes: dict = dataclasses.field(default_factory=dict)   # (lookback, mode) -> gt_scenes
 
   @property
   def cameras(self) -> tuple:
@@ -126,27 +127,44 @@ def prepare(name: str, nusc, eval_set: str, cameras: Sequence[str] | None = None
   return EvalSet(name, nusc, eval_set, cfg, seqs, groups, restrict, gt)
 
 
+def gt_scenes(es: EvalSet, lookback: int, mode: str = 'camera') -> tracking.Scene:
+  """All of `es` as one scene batch of ground-truth inputs [S,C,T,...] (track_lib.scene_batch,
+  each object's last sighting looked up `lookback` frames back; scene mode: by any camera)."""
+  key = (lookback, mode)
+  if key not in es.scenes:
+    es.scenes[key] = track_lib.scene_batch(es.groups, True, len(es.groups), lookback,
+                                           scene_mode=mode == 'scene')
+  return es.scenes[key]
+
+
 def track_results(es: EvalSet, cfg_track: tracking.TrackConfig,
-                  noise: gt_detections.Noise) -> dict:
+                  noise: gt_detections.Noise, mode: str = 'camera', merge_rule: str = 'ray'
+                  ) -> dict:
   """The nuScenes tracking results dict of `es` tracked on perturbed ground truth.
 
   track_lib.track_split's steps with all scenes in one batch: scene_batch (the gt inputs, look-back
-  max_age + 1), the jitted scan (tracking.track_scenes_jit, compiled once per static config, not
-  once per call), then the command's export (track_lib.results_dicts), in memory.
+  max_age + 1), the jitted scan (tracking.track_scenes_jit, or scene_tracking.track_scenes_jit
+  in scene mode with `merge_rule`; compiled once per static config, not once per call), then
+  the command's export (track_lib.results_dicts), in memory.
   """
-  lookback = int(cfg_track.max_age) + 1
-  if lookback not in es.scenes:
-    es.scenes[lookback] = track_lib.scene_batch(es.groups, True, len(es.groups), lookback)
-  _, (out, dets) = tracking.track_scenes_jit(gt_detections.detect, noise, es.scenes[lookback],
-                                             cfg_track, return_detections=True)
+  scenes = gt_scenes(es, int(cfg_track.max_age) + 1, mode)
+  if mode == 'scene':
+    _, (out, dets) = scene_tracking.track_scenes_jit(
+        gt_detections.detect, noise, scenes, cfg_track, merge_rule=merge_rule,
+        return_detections=True)
+    dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), jax.device_get(dets))
+  else:
+    _, (out, dets) = tracking.track_scenes_jit(gt_detections.detect, noise, scenes, cfg_track,
+                                               return_detections=True)
   out, dets = jax.device_get((out, dets))
   return track_lib.results_dicts([(es.groups, out, dets)], es.sequences,
                                  kinds=('tracking',))['tracking']
 
 
-def scores(es: EvalSet, cfg_track: tracking.TrackConfig, noise: gt_detections.Noise) -> dict:
+def scores(es: EvalSet, cfg_track: tracking.TrackConfig, noise: gt_detections.Noise,
+           mode: str = 'camera', merge_rule: str = 'ray') -> dict:
   """The devkit's tracking metrics (serialised TrackingMetrics) of one run on `es`."""
-  results = track_results(es, cfg_track, noise)
+  results = track_results(es, cfg_track, noise, mode, merge_rule)
   metrics, _ = evaluate.evaluate_tracking(results, es.nusc, es.eval_set, gt=es.gt)
   return metrics.serialize()
 
@@ -461,16 +479,21 @@ def _run_study(args) -> int:
                            nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val'))
   report = study(train, heldout, scfg, cache, log=log)
   report['command'] = command_line(args)
-  text = markdown(report)
-  print(text)
-  if args.out:
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, 'w') as f:
-      json.dump(report, f, indent=1)
-    with open(os.path.splitext(args.out)[0] + '.md', 'w') as f:
-      f.write(text)
+  write_report(args.out, report, markdown(report))
   log(f'study took {report["seconds"]:.0f} s')
   return 0
+
+
+def write_report(path: str, report: dict, text: str) -> None:
+  """Prints the tables `text`; with a path, writes the report there (JSON) and the tables
+  beside it (the same name, .md)."""
+  print(text)
+  if path:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, 'w') as f:
+      json.dump(report, f, indent=1)
+    with open(os.path.splitext(path)[0] + '.md', 'w') as f:
+      f.write(text + '\n')
 
 
 def _run_gt_ablation(args) -> int:

@@ -1,0 +1,337 @@
+"""The soft tracker and the clip loss: the scanned tracker, differentiable over whole clips.
+
+The association loss (association_loss.py) scores one frame pair whose tracks are the previous
+frame's ground truth. The tracker at test time associates against its own earlier decisions.
+This module runs that tracker itself, made differentiable, over clips of T frames, and scores
+every frame against the tracks the tracker really carries.
+
+**The soft tracker step.** It uses the hard step's cost and gates (camera mode:
+`association.pairwise_costs`; scene mode: `scene_tracking.scene_costs`, after the same
+cross-camera merge). Each frame makes two decisions from these costs:
+
+* *Bookkeeping, hard.* This is the hard tracker's `tracking.lifecycle` on the hard matcher's
+  result. The hard tracker here has the dustbin as a gate (`cfg.track.max_cost` = the soft
+  dustbin cost u). It decides which slots live, coast, open or die, their ids and ages, and the
+  ground-truth instance each slot follows. There is no gradient through it.
+* *Values, soft.* The Sinkhorn plan P [K+1, M+1] (`association.sinkhorn_log_plan`) has both
+  dustbins at cost u / 2 each, so a pair is worth matching exactly when its cost is below u, as
+  in the gated hard matcher. A track's existence e_j enters as a prior: its cost minus
+  temperature * log e_j. A slot that stays (matched or coasting) takes the expectation of the
+  plan:
+
+      x_j' = sum_i P[i,j] x_i + (1 - m_j) x_j^coast,    m_j = sum_i P[i,j],
+      e_j' = m_j + (1 - m_j) e_j.
+
+  A slot opened by detection i takes x_i, with existence P[i, dustbin] (the birth mass). The
+  soft values are the ones the cost reads: camera mode's centre, box, depth, velocity and
+  location; scene mode's world location and velocity. Class, score, size and heading follow the
+  hard decision.
+
+As the temperature goes to 0 the plan becomes the optimal gated assignment. Where that agrees
+with the greedy matcher, the soft tracker's values, ids and outputs are the hard tracker's (at
+cfg.track.max_cost = u; `tests/test_soft_tracking.py`). The scan is differentiable end to end
+with respect to alpha, beta, delta, u and the temperature (`SoftWeights`), and to every
+detection value the cost reads (the network's tracking, depth and velocity heads).
+
+**Identity.** A slot's identity is the ground-truth instance of the detection it last took
+(matched or opened with). This is the object it follows now, the one the devkit pairs it with,
+so a switch counts once, when it happens.
+
+**The clip loss** (`clip_terms`), at every frame, against the slots before the update:
+* each valid detection's row of the plan against its target. The target is the live slot that
+  follows the detection's instance, the most recently matched one if several do. It is the
+  dustbin (a birth) when no live slot follows the instance or the gates forbid the pair. A
+  false box (instance -1) always targets the dustbin.
+* each live slot that no detection targets (its object was missed, left, or it follows a false
+  box): its column against the tracks' dustbin, i.e. -log P[K, j], the death / miss term.
+
+The loss is minus the mean log-probability over all of these terms of the clip. Fed by the
+hard tracker's own bookkeeping, it sees coasting tracks, aged tracks, tracks opened on false
+boxes, and every earlier mistake, which the pair loss cannot.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cftrack_jax import association
+from cftrack_jax import geometry
+from cftrack_jax import scene_tracking
+from cftrack_jax import tracking
+from cftrack_jax import types
+from cftrack_jax import world
+
+MODES = ('camera', 'scene')
+MIN_EXIST = 1e-6   # the existence floor inside log e (a slot opened with no birth mass)
+
+
+@struct.dataclass
+class SoftWeights:
+  """The soft tracker's differentiable parameters, []: alpha (px^-2), beta (m^-2), delta
+  ((m/s)^-2), the dustbin cost u (cost units: a pair costlier than u is not worth matching;
+  the hard tracker's cfg.track.max_cost) and the temperature (cost units)."""
+  alpha: jax.Array
+  beta: jax.Array
+  delta: jax.Array
+  unmatched_cost: jax.Array
+  temperature: jax.Array
+
+  def hard(self, cfg: tracking.TrackConfig) -> tracking.TrackConfig:
+    """cfg with these weights and the dustbin as its max_cost (the hard tracker they make)."""
+    return cfg.replace(alpha=self.alpha, beta=self.beta, delta=self.delta,
+                       max_cost=self.unmatched_cost)
+
+
+@struct.dataclass
+class SoftState:
+  """tracks: the hard tracker's state (types.TrackState in camera mode,
+  scene_tracking.WorldTracks in scene mode) holding the soft values; exist: [M] each slot's
+  existence mass in [0, 1]; inst: [M] i32 the ground-truth instance each slot follows (-1:
+  none or a false box)."""
+  tracks: Any
+  exist: jax.Array
+  inst: jax.Array
+
+
+@struct.dataclass
+class ClipTerms:
+  """One frame's clip-loss terms (`clip_terms`): row_ll / col_ll: [] summed log-probabilities of
+  the detections' and the unclaimed tracks' targets; rows / cols: [] how many."""
+  row_ll: jax.Array
+  rows: jax.Array
+  col_ll: jax.Array
+  cols: jax.Array
+
+
+def log_plan(costs: association.Costs, exist, sw: SoftWeights, num_iters: int) -> jax.Array:
+  """[K+1, M+1] log Sinkhorn plan: the costs with the existence prior, each dustbin at u / 2."""
+  cost = costs.cost - sw.temperature * jnp.log(jnp.maximum(exist, MIN_EXIST))[None, :]
+  return association.sinkhorn_log_plan(costs._replace(cost=cost), sw.temperature,
+                                       sw.unmatched_cost / 2, num_iters)
+
+
+def clip_terms(lp, allowed, det_valid, det_inst, tracks_id, tracks_age, tracks_inst) -> ClipTerms:
+  """The clip loss's terms of one frame (module docstring) against the slots before the update.
+
+  lp: [K+1, M+1] log plan; allowed: [K,M] the gates; det_valid, det_inst: [K]; tracks_id,
+  tracks_age, tracks_inst: [M].
+  """
+  k, m = allowed.shape
+  live = tracks_id >= 0
+  same = ((det_inst[:, None] == tracks_inst[None, :]) & live[None, :]
+          & (det_inst[:, None] >= 0) & det_valid[:, None])
+  pick = association.first_argmin(jnp.where(same, tracks_age[None, :], jnp.iinfo(jnp.int32).max),
+                                   axis=1)
+  has = same.any(1) & allowed[jnp.arange(k), pick]
+  target = jnp.where(has, pick, m)
+  row_ll = jnp.take_along_axis(lp[:k], target[:, None], axis=1)[:, 0]
+  claimed = jnp.zeros((m + 1,), bool).at[jnp.where(det_valid & has, target, m)].set(True)[:m]
+  unclaimed = live & ~claimed
+  return ClipTerms(row_ll=jnp.sum(jnp.where(det_valid, row_ll, 0.0)), rows=jnp.sum(det_valid),
+                   col_ll=jnp.sum(jnp.where(unclaimed, lp[k, :m], 0.0)), cols=jnp.sum(unclaimed))
+
+
+def _blend(lp, stays, opened, src, det_value, old_value):
+  """Each slot's soft value: the plan's expectation where it stays, detection src's where it
+  opens, old_value elsewhere. det_value [K,...], old_value [M,...]."""
+  k, m = lp.shape[0] - 1, lp.shape[1] - 1
+  p = jnp.exp(lp[:k, :m])
+  mass = jnp.clip(jnp.sum(p, 0), 0.0, 1.0)
+  flat = det_value.reshape(k, -1)
+  avg = ((p.T @ flat).reshape(old_value.shape)
+         + (1.0 - mass).reshape((m,) + (1,) * (old_value.ndim - 1)) * old_value)
+  return tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
+
+
+def _existence(lp, exist, slots: tracking.Slots):
+  """[M] the existence after the frame (module docstring)."""
+  k, m = lp.shape[0] - 1, lp.shape[1] - 1
+  mass = jnp.clip(jnp.sum(jnp.exp(lp[:k, :m]), 0), 0.0, 1.0)
+  stays = slots.matched | slots.coast
+  born = jnp.exp(lp[slots.src, m])
+  return jnp.where(slots.opened, born, jnp.where(stays, mass + (1.0 - mass) * exist, 0.0))
+
+
+def _bookkeeping(st: SoftState, costs, dets, det_inst, cfg, lp):
+  """The hard matcher and lifecycle on the same costs, the slots' instances, the loss terms.
+
+  costs: without the dustbin gate, which only the hard matcher applies (in the plan the dustbin
+  is soft: a hard gate there would make the loss jump where a pair's cost crosses u).
+  """
+  hard = costs._replace(allowed=costs.allowed & (costs.cost <= cfg.max_cost))
+  r2c = association.match(jax.lax.stop_gradient(hard), cfg.matcher)
+  c2r = association.col_to_row(r2c, st.inst.shape[0])
+  slots = tracking.lifecycle(st.tracks, dets, r2c, c2r, cfg)
+  terms = clip_terms(lp, costs.allowed, dets.valid, det_inst, st.tracks.id, st.tracks.age,
+                     st.inst)
+  inst = jnp.where(slots.take, det_inst[slots.src],
+                   jnp.where(slots.matched | slots.coast, st.inst, -1))
+  return slots, inst, terms
+
+
+# ----------------------------------------------------------------------------- camera mode
+def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_inst,
+                  frame: types.Frame, cfg: tracking.TrackConfig, num_iters: int):
+  """One soft step of a (scene, camera) sequence: (SoftState, (FrameOutput, ClipTerms)).
+
+  dets: K detections in descending score order, det_inst [K] i32 their instances (-1: false).
+  The hard counterpart is tracking.update at sw.hard(cfg).
+  """
+  cfg = sw.hard(cfg)
+  state = st.tracks
+  dets = _zero_padding(dets, jnp.broadcast_to(frame.valid, dets.valid.shape))
+  dt = jnp.where(state.time < 0, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
+  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  costs = association.pairwise_costs(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
+                                     radius=cfg.radius, dt=dt)
+  lp = log_plan(costs, st.exist, sw, num_iters)
+  slots, inst, terms = _bookkeeping(st, costs, dets, det_inst, cfg, lp)
+  old = tracking._propagate(state, frame.calib, dt) if cfg.propagate else state  # pylint: disable=protected-access
+  from_det = jax.tree.map(lambda x: x[slots.src], dets)
+  stays = slots.matched | slots.coast
+  soft = lambda name: _blend(lp, stays, slots.opened, slots.src, getattr(dets, name),
+                             getattr(old, name))
+  pick = lambda name: tracking.take_where(slots.take, getattr(from_det, name), getattr(old, name))
+  new = state.replace(
+      id=slots.id, age=slots.age, active=slots.active, next_id=slots.next_id,
+      **{n: soft(n) for n in ('center', 'bbox', 'depth', 'velocity', 'location')},
+      **{n: pick(n) for n in ('cls', 'score', 'dim', 'rot_y', 'attribute')},
+      pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
+  new = SoftState(tracks=new, exist=_existence(lp, st.exist, slots), inst=inst)
+  new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, st)
+  terms = jax.tree.map(lambda x: jnp.where(frame.valid, x, jnp.zeros_like(x)), terms)
+  return new, (tracking.frame_output(new.tracks, frame.valid, cfg), terms)
+
+
+# ----------------------------------------------------------------------------- scene mode
+def _zero_padding(dets: types.Detections, ok) -> types.Detections:
+  """dets with every field 0 where ok (broadcast against the leading axes) is False."""
+  return jax.tree.map(lambda x: jnp.where(ok.reshape(ok.shape + (1,) * (x.ndim - ok.ndim)), x,
+                                          jnp.zeros_like(x)), dets)
+
+
+def _finite_padding(frames: types.Frame) -> types.Frame:
+  """frames [C] with an identity pose and a unit camera where a frame is padding: a padding
+  frame's matrices and detections may be NaN, which the forward pass masks out but gradients
+  do not (0 * NaN). The detections of a padding frame are zeroed likewise (scene_update)."""
+  ok = frames.valid[:, None, None]
+  unit = jnp.asarray([[1.0, 0, 1, 0], [0, 1, 1, 0], [0, 0, 1, 0]], frames.calib.dtype)
+  eye = jnp.eye(4, dtype=frames.cam_to_ego.dtype)
+  return frames.replace(cam_to_ego=jnp.where(ok, frames.cam_to_ego, eye),
+                        ego_to_global=jnp.where(ok, frames.ego_to_global, eye),
+                        calib=jnp.where(ok, frames.calib, unit))
+
+
+def _views_before(tracks, calib) -> types.TrackState:
+  """scene_tracking.camera_views of the tracks as each camera was at the previous sample, with
+  gradients only through the centres, projected from points kept in front of the camera.
+
+  The hard views' boxes and visibility only gate; a track behind a camera or near its plane
+  projects to ~1e6 px with derivatives that overflow float32, and zero times inf is NaN in the
+  backward pass even where the gates mask the pair out.
+  """
+  views = scene_tracking.camera_views(jax.lax.stop_gradient(tracks),
+                                      jax.lax.stop_gradient(tracks.location),
+                                      tracks.pre_cam_to_global, calib)
+  zeros = jnp.zeros_like(tracks.yaw)
+  loc = jax.vmap(lambda c2g: world.world_to_camera(tracks.location, zeros, tracks.velocity,
+                                                   c2g)[0])(tracks.pre_cam_to_global)
+  ahead = loc[..., 2:3] > 1.0
+  safe = jnp.where(ahead, loc, jnp.asarray([0.0, 0.0, 1.0]))
+  center = geometry.project_to_image(safe[..., None, :], calib[:, None])[..., 0, :]
+  return views.replace(center=jnp.where(ahead, center, jax.lax.stop_gradient(views.center)))
+
+
+def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_inst,
+                 frames: types.Frame, cfg: tracking.TrackConfig, merge_rule: str,
+                 num_iters: int, max_detections: int | None = None):
+  """One soft step of a scene (all C cameras): (SoftState, (WorldOutput, ClipTerms)).
+
+  dets: Detections [C,K] of the sample's cameras, det_inst [C,K]; max_detections: keep the
+  best-scoring N of the C*K merged detections (the plan is [N+1, M+1]); None keeps all. The
+  hard counterpart is scene_tracking.step at sw.hard(cfg).
+  """
+  cfg = sw.hard(cfg)
+  tracks = st.tracks
+  frames = _finite_padding(frames)
+  before = _views_before(tracks, frames.calib)
+  dets = _zero_padding(dets, frames.valid[:, None])
+  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)
+  now = frames.timestamp[0]
+  wd, order = scene_tracking.merged(scene_tracking.lift(dets, to_global), to_global, cfg,
+                                    merge_rule, max_detections)
+  det_inst = det_inst.reshape(-1)[order]
+  d = wd.dets
+  predicted = scene_tracking.coast(tracks.location, tracks.velocity,
+                                   scene_tracking.elapsed(tracks, now))
+  costs = scene_tracking.scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
+  lp = log_plan(costs, st.exist, sw, num_iters)
+  slots, inst, terms = _bookkeeping(st, costs, d, det_inst, cfg, lp)
+  stays = slots.matched | slots.coast
+  soft = lambda det_value, old: _blend(lp, stays, slots.opened, slots.src, det_value, old)
+  new = scene_tracking.after(tracks, slots, wd, frames, to_global,
+                             location=soft(wd.location, predicted),
+                             velocity=soft(wd.velocity, tracks.velocity))
+  valid = frames.valid[0]
+  out = scene_tracking.world_output(new, valid, cfg)
+  new = SoftState(tracks=new, exist=_existence(lp, st.exist, slots), inst=inst)
+  new = jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, st)
+  terms = jax.tree.map(lambda x: jnp.where(valid, x, jnp.zeros_like(x)), terms)
+  return new, (out, terms)
+
+
+# ----------------------------------------------------------------------------- clips
+def init_soft(mode: str, num_slots: int, frames: types.Frame) -> SoftState:
+  """An empty soft tracker for one sequence; frames: its first frame (camera mode) or the C
+  frames of its first sample (scene mode), for the image shapes."""
+  if mode == 'camera':
+    tracks = tracking.init_state(num_slots, frames.image.shape[:2])
+  else:
+    tracks = scene_tracking.init_world(num_slots, frames.image.shape[0], frames.image.shape[1:3])
+  return SoftState(tracks=tracks, exist=jnp.zeros((num_slots,)),
+                   inst=jnp.full((num_slots,), -1, jnp.int32))
+
+
+def track_clips(sw: SoftWeights, frames: types.Frame, dets: types.Detections, det_inst, reset,
+                cfg: tracking.TrackConfig, mode: str = 'camera', merge_rule: str = 'ray',
+                num_iters: int = 20, max_detections: int | None = None):
+  """The soft tracker over one sequence as ONE lax.scan, restarted where `reset` [T] is True.
+
+  Camera mode: frames [T,...], dets [T,K], det_inst [T,K]; scene mode: frames, dets and
+  det_inst with leaves [T,C,...]. A clip of L frames is a run of the scan between resets
+  (reset[t] = t % L == 0): every clip starts from an empty tracker. Returns (outputs [T,M]:
+  FrameOutput or WorldOutput, ClipTerms [T]).
+  """
+  if mode not in MODES:
+    raise ValueError(f'soft tracker mode must be one of {MODES}, got {mode!r}')
+  init = init_soft(mode, cfg.num_slots, jax.tree.map(lambda x: x[0], frames))
+
+  def body(st, xs):
+    frame, d, inst, r = xs
+    st = jax.tree.map(lambda a, b: jnp.where(r, a, b), init, st)
+    if mode == 'camera':
+      return camera_update(sw, st, d, inst, frame, cfg, num_iters)
+    return scene_update(sw, st, d, inst, frame, cfg, merge_rule, num_iters, max_detections)
+
+  _, (out, terms) = jax.lax.scan(body, init, (frames, dets, det_inst, reset))
+  return out, terms
+
+
+def clip_loss(terms: ClipTerms) -> jax.Array:
+  """[] minus the mean log-probability of every row and column term in `terms` (any shape)."""
+  n = jnp.sum(terms.rows) + jnp.sum(terms.cols)
+  return -(jnp.sum(terms.row_ll) + jnp.sum(terms.col_ll)) / jnp.maximum(n, 1)
+
+
+def clip_resets(num_frames: int, clip_frames: int) -> jax.Array:
+  """[T] bool: True at the first frame of every clip of clip_frames frames."""
+  return jnp.arange(num_frames) % clip_frames == 0
+
+
+__all__ = ['MODES', 'SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
+           'camera_update', 'scene_update', 'init_soft', 'track_clips', 'clip_loss',
+           'clip_resets']

@@ -1,0 +1,222 @@
+"""The association parameters fitted through the soft tracker, on clips against frame pairs.
+
+`cftrack study clip-association` fits (log alpha, log beta, log delta, dustbin cost u) by Adam
+on the clip loss of cftrack_jax/soft_tracking.py. The data are perturbed ground truth of
+synthetic mini_train (gt_detections.detect_labelled, the study's noise, training noise seeds
+distinct from the evaluation's). The loss is the same for two horizons:
+
+* clip-trained: clips of `clip_frames` frames (default 8). The soft tracker carries its own
+  tracks through them, coasting, ageing, opened on false boxes, after its own mistakes.
+* pair-trained: clips of 2 frames. The tracks of the second frame are the first frame's
+  detections, so nothing the tracker did before counts: the pair loss's view.
+
+Each fitted set is then the hard tracker's (alpha, beta, delta, and u as cfg.track.max_cost).
+It is scored by the devkit on held-out synthetic mini_val and the real six-camera fixture, in
+camera and in scene mode, over the evaluation noise seeds. Beside them run pixel-only (beta =
+delta = 0) and the noise-matched analytic weights (association.matched_weights). The
+differences are paired over seeds.
+
+    cftrack study clip-association --synth runs/i15/synth \\
+        --real ../shared/fixtures/nuscenes_real_6cam --out runs/i15/clip.json
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from configs.studies import association as study_config
+from cftrack_jax import gt_detections
+from cftrack_jax import soft_tracking
+from cftrack_jax import tracking
+from cftrack_jax.data import nuscenes_reader
+from eval.studies import association
+
+CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
+            'CAM_FRONT_LEFT')
+METRICS = ('amota', 'mota', 'ids', 'frag', 'fp', 'recall')
+INIT = (1e-2, 1e-2, 1e-2, 5.0)     # alpha, beta, delta, u at the start of every fit
+
+
+def soft_weights(theta, temperature=1.0) -> soft_tracking.SoftWeights:
+  """theta [4] = (log alpha, log beta, log delta, log u) -> SoftWeights."""
+  w = jnp.exp(theta)
+  return soft_tracking.SoftWeights(alpha=w[0], beta=w[1], delta=w[2], unmatched_cost=w[3],
+                                   temperature=jnp.float32(temperature))
+
+
+def labelled(es: association.EvalSet, noise: dict, seeds, mode: str, lookback: int):
+  """(frames, Detections, instances) of every sequence of `es` once per noise seed.
+
+  Camera mode: leaves [S*seeds, C, T, ...]; scene mode [S*seeds, T, C, ...] (the soft scan's
+  layout). Perturbed ground truth is what `cftrack track --detections gt --noise` feeds.
+  """
+  scenes = association.gt_scenes(es, lookback, mode)
+  detect = lambda nz, f, e: gt_detections.detect_labelled(nz, f, None, None, e)
+  over = jax.jit(jax.vmap(jax.vmap(jax.vmap(detect, (None, 0, 0)), (None, 0, 0)), (None, 0, 0)))
+  parts = [over(gt_detections.Noise.create(**dict(noise, seed=s)), scenes.frames, scenes.extra)
+           for s in seeds]
+  dets = jax.tree.map(lambda *x: jnp.concatenate(x), *[p[0] for p in parts])
+  inst = jnp.concatenate([p[1] for p in parts])
+  frames = jax.tree.map(lambda x: jnp.concatenate([x] * len(seeds)), scenes.frames)
+  if mode == 'scene':
+    frames, dets, inst = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), (frames, dets, inst))
+  return frames, dets, inst
+
+
+def loss(theta, frames, dets, inst, cfg: tracking.TrackConfig, mode: str, clip_frames: int,
+         merge_rule: str = 'ray', max_detections: int | None = None, temperature=1.0):
+  """[] the clip loss of `labelled`'s data, clips of clip_frames frames."""
+  sw = soft_weights(theta, temperature)
+  t = inst.shape[2] if mode == 'camera' else inst.shape[1]
+  reset = soft_tracking.clip_resets(t, clip_frames)
+  run = lambda f, d, i: soft_tracking.track_clips(
+      sw, f, d, i, reset, cfg, mode=mode, merge_rule=merge_rule,
+      max_detections=max_detections)[1]
+  if mode == 'camera':
+    run = jax.vmap(run)
+  return soft_tracking.clip_loss(jax.vmap(run)(frames, dets, inst))
+
+
+@functools.partial(jax.jit, static_argnames=('mode', 'clip_frames', 'merge_rule',
+                                              'max_detections', 'steps', 'lr'))
+def _fit(theta, frames, dets, inst, cfg, mode, clip_frames, merge_rule, max_detections,
+         steps, lr):
+  opt = optax.adam(lr)
+  value_and_grad = jax.value_and_grad(loss)
+
+  def step(carry, _):
+    th, s = carry
+    value, g = value_and_grad(th, frames, dets, inst, cfg, mode, clip_frames, merge_rule,
+                              max_detections)
+    upd, s = opt.update(g, s)
+    return (optax.apply_updates(th, upd), s), value
+
+  (theta, _), values = jax.lax.scan(step, (theta, opt.init(theta)), None, length=steps)
+  return theta, values
+
+
+def fit(data, cfg: tracking.TrackConfig, mode: str, clip_frames: int, steps: int = 150,
+        lr: float = 0.05, merge_rule: str = 'ray', max_detections: int | None = None) -> dict:
+  """Adam on the clip loss from INIT: the fitted {'alpha', 'beta', 'delta', 'max_cost'} and
+  the loss at the first and the last step."""
+  theta0 = jnp.log(jnp.asarray(INIT, jnp.float32))
+  t0 = time.perf_counter()
+  theta, values = _fit(theta0, *data, cfg, mode, clip_frames, merge_rule, max_detections,
+                       steps, lr)
+  w, values = np.exp(np.asarray(theta, np.float64)), np.asarray(values)
+  return {'alpha': float(w[0]), 'beta': float(w[1]), 'delta': float(w[2]),
+          'max_cost': float(w[3]),
+          'loss_first': float(values[0]), 'loss_last': float(values[-1]),
+          'seconds': time.perf_counter() - t0}
+
+
+def paired(rows: dict, base: str) -> dict:
+  """Per row: each metric's mean over seeds and its paired difference to row `base`
+  (mean, standard error over seeds)."""
+  out = {}
+  for name, per_seed in rows.items():
+    r = {}
+    for k in METRICS:
+      v = np.asarray([s[k] for s in per_seed], np.float64)
+      d = v - np.asarray([s[k] for s in rows[base]], np.float64)
+      r[k] = float(v.mean())
+      r[k + '_diff'] = float(d.mean())
+      r[k + '_se'] = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+    out[name] = r
+  return out
+
+
+def evaluate_rows(es: association.EvalSet, mode: str, base: dict, rows: dict, seeds,
+                  noise: dict, merge_rule: str = 'ray', log=print) -> dict:
+  """{row: [metrics per seed]} of the hard tracker at base + each row's overrides on `es`."""
+  out = {}
+  for name, over in rows.items():
+    cfg = tracking.TrackConfig.from_config(base, **over)
+    out[name] = []
+    for s in seeds:
+      m = association.scores(es, cfg, gt_detections.Noise.create(**dict(noise, seed=s)), mode,
+                             merge_rule)
+      out[name].append({k: float(m[k]) for k in METRICS})
+    log(f'  {es.name} {mode} {name}: AMOTA '
+        f'{np.mean([r["amota"] for r in out[name]]):.3f} IDS '
+        f'{np.mean([r["ids"] for r in out[name]]):.1f}')
+  return out
+
+
+def study(train: association.EvalSet, heldout, modes, scfg, log=print) -> dict:
+  """Fits (pair, clip) per mode on `train`, scores every row on each of `heldout`."""
+  c = scfg.clip_association
+  noise = dict(scfg.noise)
+  report = {'noise': noise, 'train_seeds': list(c.train_seeds), 'seeds': list(c.seeds),
+            'clip_frames': c.clip_frames, 'fits': {}, 'tables': {}}
+  t_start = time.perf_counter()
+  for mode in modes:
+    base = dict(c.track.to_dict(), num_slots=c.num_slots[mode])
+    cfg = tracking.TrackConfig.from_config(base)
+    data = labelled(train, noise, c.train_seeds, mode, int(cfg.max_age) + 1)
+    fits = {}
+    for name, frames_per_clip in (('pair-trained', 2), ('clip-trained', c.clip_frames)):
+      fits[name] = fit(data, cfg, mode, frames_per_clip, c.steps, c.lr, c.merge,
+                       c.max_detections if mode == 'scene' else None)
+      log(f'{mode} {name}: {json.dumps(fits[name])}')
+    report['fits'][mode] = fits
+    matched = association.matched_weights(noise)
+    rows = {'pixel only': dict(alpha=1.0, beta=0.0, delta=0.0),
+            'noise-matched': dict(alpha=1.0, **matched)}
+    for name, f in fits.items():
+      rows[name] = {k: f[k] for k in ('alpha', 'beta', 'delta', 'max_cost')}
+      rows[name + ', no dustbin gate'] = {k: f[k] for k in ('alpha', 'beta', 'delta')}
+    for es in heldout:
+      per_seed = evaluate_rows(es, mode, base, rows, c.seeds, noise, c.merge, log)
+      report['tables'][f'{es.name}, {mode} mode'] = {'rows': rows,
+                                                     'scores': paired(per_seed, 'pixel only')}
+  report['seconds'] = time.perf_counter() - t_start
+  return report
+
+
+def markdown(report: dict) -> str:
+  """The report's tables: mean over seeds, and the paired difference to pixel only."""
+  lines = []
+  for title, table in report['tables'].items():
+    lines += ['', f'{title} (mean over noise seeds {report["seeds"]}; IDS and AMOTA '
+              'differences to pixel only, paired, ± standard error)', '',
+              '| tracker | alpha | beta | delta | max_cost | AMOTA | vs pixel | MOTA | IDS | '
+              'vs pixel | FRAG | FP | recall |', '|' + '---|' * 13]
+    for name, s in table['scores'].items():
+      w = table['rows'][name]
+      num = lambda k, w=w: f'{w[k]:.3g}' if k in w else 'inf' if k == 'max_cost' else '-'
+      lines.append(
+          f'| {name} | {num("alpha")} | {num("beta")} | {num("delta")} | {num("max_cost")} | '
+          f'{s["amota"]:.3f} | {s["amota_diff"]:+.3f} ± {s["amota_se"]:.3f} | {s["mota"]:.3f} | '
+          f'{s["ids"]:.1f} | {s["ids_diff"]:+.1f} ± {s["ids_se"]:.1f} | {s["frag"]:.1f} | '
+          f'{s["fp"]:.0f} | {s["recall"]:.3f} |')
+  return '\n'.join(lines)
+
+
+def run(args) -> int:
+  """`cftrack study clip-association` (flags in cftrack_jax/cli.py): writes args.out (JSON)
+  and the same name .md, prints the tables."""
+  scfg = study_config.get_config()
+  c = scfg.clip_association
+  c.update(clip_frames=args.clip_frames, steps=args.steps,
+           train_seeds=tuple(args.train_seeds), seeds=tuple(args.seeds))
+  log = lambda s: print(s, file=sys.stderr, flush=True)
+  synth = nuscenes_reader.load_nuscenes(args.version, args.synth)
+  train = association.prepare('synthetic mini_train', synth, 'mini_train', CAMERAS6)
+  heldout = [association.prepare('synthetic mini_val', synth, 'mini_val', CAMERAS6)]
+  if args.real:
+    heldout.append(association.prepare(
+        'real scene-0916', nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val',
+        CAMERAS6))
+  report = study(train, heldout, tuple(args.modes), scfg, log)
+  association.write_report(args.out, report, markdown(report))
+  log(f'study took {report["seconds"]:.0f} s')
+  return 0
