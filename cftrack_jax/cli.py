@@ -228,6 +228,8 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--clip-frames', type=int, default=ca.clip_frames,
                  help='frames per clip of the clip-trained fit')
   q.add_argument('--steps', type=int, default=ca.steps, help='Adam steps per fit')
+  q.add_argument('--straight-through', action='store_true',
+                 help="fit with the hard tracker's values carried forward (SoftWeights)")
   q.add_argument('--train-seeds', type=_numbers(int), default=_join(ca.train_seeds),
                  help='noise seeds of the fitted data')
   q.add_argument('--seeds', type=_numbers(int), default=_join(ca.seeds),

@@ -73,12 +73,18 @@ MIN_EXIST = 1e-6   # the existence floor inside log e (a slot opened with no bir
 class SoftWeights:
   """The soft tracker's differentiable parameters, []: alpha (px^-2), beta (m^-2), delta
   ((m/s)^-2), the dustbin cost u (cost units: a pair costlier than u is not worth matching;
-  the hard tracker's cfg.track.max_cost) and the temperature (cost units)."""
+  the hard tracker's cfg.track.max_cost) and the temperature (cost units).
+
+  straight_through (static): the slots carry the hard tracker's values forward and the plan's
+  expectation's gradient backward (value = hard + soft - stop_gradient(soft)), so that every
+  frame's cost sees exactly the tracks the hard tracker would hold; False carries the
+  expectations themselves (module docstring)."""
   alpha: jax.Array
   beta: jax.Array
   delta: jax.Array
   unmatched_cost: jax.Array
   temperature: jax.Array
+  straight_through: bool = struct.field(pytree_node=False, default=False)
 
   def hard(self, cfg: tracking.TrackConfig) -> tracking.TrackConfig:
     """cfg with these weights and the dustbin as its max_cost (the hard tracker they make)."""
@@ -135,16 +141,22 @@ def clip_terms(lp, allowed, det_valid, det_inst, tracks_id, tracks_age, tracks_i
                    col_ll=jnp.sum(jnp.where(unclaimed, lp[k, :m], 0.0)), cols=jnp.sum(unclaimed))
 
 
-def _blend(lp, stays, opened, src, det_value, old_value):
+def _blend(lp, slots: tracking.Slots, det_value, old_value, straight_through: bool):
   """Each slot's soft value: the plan's expectation where it stays, detection src's where it
-  opens, old_value elsewhere. det_value [K,...], old_value [M,...]."""
+  opens, old_value elsewhere (straight_through: SoftWeights'). det_value [K,...], old_value
+  [M,...]."""
+  stays, opened, src = slots.matched | slots.coast, slots.opened, slots.src
   k, m = lp.shape[0] - 1, lp.shape[1] - 1
   p = jnp.exp(lp[:k, :m])
   mass = jnp.clip(jnp.sum(p, 0), 0.0, 1.0)
   flat = det_value.reshape(k, -1)
   avg = ((p.T @ flat).reshape(old_value.shape)
          + (1.0 - mass).reshape((m,) + (1,) * (old_value.ndim - 1)) * old_value)
-  return tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
+  soft = tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
+  if not straight_through:
+    return soft
+  hard = tracking.take_where(slots.take, det_value[src], old_value)
+  return hard + (soft - jax.lax.stop_gradient(soft))
 
 
 def _existence(lp, exist, slots: tracking.Slots):
@@ -192,9 +204,8 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
   slots, inst, terms = _bookkeeping(st, costs, dets, det_inst, cfg, lp)
   old = tracking._propagate(state, frame.calib, dt) if cfg.propagate else state  # pylint: disable=protected-access
   from_det = jax.tree.map(lambda x: x[slots.src], dets)
-  stays = slots.matched | slots.coast
-  soft = lambda name: _blend(lp, stays, slots.opened, slots.src, getattr(dets, name),
-                             getattr(old, name))
+  soft = lambda name: _blend(lp, slots, getattr(dets, name), getattr(old, name),
+                             sw.straight_through)
   pick = lambda name: tracking.take_where(slots.take, getattr(from_det, name), getattr(old, name))
   new = state.replace(
       id=slots.id, age=slots.age, active=slots.active, next_id=slots.next_id,
@@ -271,8 +282,7 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   costs = scene_tracking.scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, d, det_inst, cfg, lp)
-  stays = slots.matched | slots.coast
-  soft = lambda det_value, old: _blend(lp, stays, slots.opened, slots.src, det_value, old)
+  soft = lambda det_value, old: _blend(lp, slots, det_value, old, sw.straight_through)
   new = scene_tracking.after(tracks, slots, wd, frames, to_global,
                              location=soft(wd.location, predicted),
                              velocity=soft(wd.velocity, tracks.velocity))

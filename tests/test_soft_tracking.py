@@ -75,6 +75,26 @@ def test_low_temperature_is_the_hard_tracker_in_camera_mode():
   assert len(set(np.asarray(hard.id)[valid].tolist())) > 5
 
 
+def test_straight_through_carries_the_hard_tracks_at_any_temperature():
+  scene, dets, inst = _camera_case(noisy=True)
+  sw = _weights(alpha=0.01, beta=0.1, delta=1.0, u=20.0, temperature=1.0)
+  sw = sw.replace(straight_through=True)
+  _, hard = tracking.track_scene_jit(gt_detections.detect, STUDY_NOISE, scene,
+                                     sw.hard(camera_cases.CFG))
+  soft, _ = _track_clips(sw, scene.frames, dets, inst,
+                         soft_tracking.clip_resets(camera_cases.T, 100), camera_cases.CFG)
+  valid = np.asarray(hard.valid)
+  assert np.array_equal(valid, np.asarray(soft.valid))
+  assert np.array_equal(np.asarray(hard.id), np.asarray(soft.id))
+  for name in ('center', 'bbox', 'location', 'velocity'):
+    np.testing.assert_allclose(np.asarray(getattr(soft, name))[valid],
+                               np.asarray(getattr(hard, name))[valid], atol=1e-3)
+  # ... where the expectations themselves drift from them.
+  blended, _ = _track_clips(sw.replace(straight_through=False), scene.frames, dets, inst,
+                            soft_tracking.clip_resets(camera_cases.T, 100), camera_cases.CFG)
+  assert np.abs(np.asarray(blended.center) - np.asarray(hard.center))[valid].max() > 1.0
+
+
 def _two_camera_case():
   """An object driving from the front camera into the right one, missed at sample 3, beside a
   parked one: Scene [C=2,T], instances [C,T,K]."""

@@ -66,10 +66,11 @@ def get_config() -> ml_collections.ConfigDict:
   # pairs, scored in camera and scene mode with the paper config's tracker (`track`).
   c.clip_association = ca = ml_collections.ConfigDict()
   ca.clip_frames = 8             # frames per clip of the clip-trained fit (pairs: 2)
-  ca.steps = 150                 # Adam steps of each fit (full batch)
+  ca.steps = 200                 # Adam steps of each fit (full batch)
   ca.lr = 0.05
   ca.train_seeds = (100,)        # noise seeds of the fitted data (the evaluation's: `seeds`)
   ca.seeds = (0, 1, 2)
+  ca.straight_through = False    # soft_tracking.SoftWeights.straight_through of the fits
   ca.merge = 'ray'               # scene mode's duplicate rule
   ca.max_detections = 128        # scene mode: merged detections per sample in the soft plan
   ca.num_slots = ml_collections.ConfigDict(dict(camera=64, scene=128))

@@ -45,11 +45,12 @@ METRICS = ('amota', 'mota', 'ids', 'frag', 'fp', 'recall')
 INIT = (1e-2, 1e-2, 1e-2, 5.0)     # alpha, beta, delta, u at the start of every fit
 
 
-def soft_weights(theta, temperature=1.0) -> soft_tracking.SoftWeights:
+def soft_weights(theta, temperature=1.0, straight_through=False) -> soft_tracking.SoftWeights:
   """theta [4] = (log alpha, log beta, log delta, log u) -> SoftWeights."""
   w = jnp.exp(theta)
   return soft_tracking.SoftWeights(alpha=w[0], beta=w[1], delta=w[2], unmatched_cost=w[3],
-                                   temperature=jnp.float32(temperature))
+                                   temperature=jnp.float32(temperature),
+                                   straight_through=straight_through)
 
 
 def labelled(es: association.EvalSet, noise: dict, seeds, mode: str, lookback: int):
@@ -72,9 +73,10 @@ def labelled(es: association.EvalSet, noise: dict, seeds, mode: str, lookback: i
 
 
 def loss(theta, frames, dets, inst, cfg: tracking.TrackConfig, mode: str, clip_frames: int,
-         merge_rule: str = 'ray', max_detections: int | None = None, temperature=1.0):
+         merge_rule: str = 'ray', max_detections: int | None = None, temperature=1.0,
+         straight_through: bool = False):
   """[] the clip loss of `labelled`'s data, clips of clip_frames frames."""
-  sw = soft_weights(theta, temperature)
+  sw = soft_weights(theta, temperature, straight_through)
   t = inst.shape[2] if mode == 'camera' else inst.shape[1]
   reset = soft_tracking.clip_resets(t, clip_frames)
   run = lambda f, d, i: soft_tracking.track_clips(
@@ -86,16 +88,17 @@ def loss(theta, frames, dets, inst, cfg: tracking.TrackConfig, mode: str, clip_f
 
 
 @functools.partial(jax.jit, static_argnames=('mode', 'clip_frames', 'merge_rule',
-                                              'max_detections', 'steps', 'lr'))
+                                              'max_detections', 'steps', 'lr',
+                                              'straight_through'))
 def _fit(theta, frames, dets, inst, cfg, mode, clip_frames, merge_rule, max_detections,
-         steps, lr):
+         steps, lr, straight_through):
   opt = optax.adam(lr)
   value_and_grad = jax.value_and_grad(loss)
 
   def step(carry, _):
     th, s = carry
     value, g = value_and_grad(th, frames, dets, inst, cfg, mode, clip_frames, merge_rule,
-                              max_detections)
+                              max_detections, 1.0, straight_through)
     upd, s = opt.update(g, s)
     return (optax.apply_updates(th, upd), s), value
 
@@ -104,13 +107,14 @@ def _fit(theta, frames, dets, inst, cfg, mode, clip_frames, merge_rule, max_dete
 
 
 def fit(data, cfg: tracking.TrackConfig, mode: str, clip_frames: int, steps: int = 150,
-        lr: float = 0.05, merge_rule: str = 'ray', max_detections: int | None = None) -> dict:
+        lr: float = 0.05, merge_rule: str = 'ray', max_detections: int | None = None,
+        straight_through: bool = False) -> dict:
   """Adam on the clip loss from INIT: the fitted {'alpha', 'beta', 'delta', 'max_cost'} and
   the loss at the first and the last step."""
   theta0 = jnp.log(jnp.asarray(INIT, jnp.float32))
   t0 = time.perf_counter()
   theta, values = _fit(theta0, *data, cfg, mode, clip_frames, merge_rule, max_detections,
-                       steps, lr)
+                       steps, lr, straight_through)
   w, values = np.exp(np.asarray(theta, np.float64)), np.asarray(values)
   return {'alpha': float(w[0]), 'beta': float(w[1]), 'delta': float(w[2]),
           'max_cost': float(w[3]),
@@ -156,7 +160,8 @@ def study(train: association.EvalSet, heldout, modes, scfg, log=print) -> dict:
   c = scfg.clip_association
   noise = dict(scfg.noise)
   report = {'noise': noise, 'train_seeds': list(c.train_seeds), 'seeds': list(c.seeds),
-            'clip_frames': c.clip_frames, 'fits': {}, 'tables': {}}
+            'clip_frames': c.clip_frames, 'straight_through': c.straight_through, 'fits': {},
+            'tables': {}}
   t_start = time.perf_counter()
   for mode in modes:
     base = dict(c.track.to_dict(), num_slots=c.num_slots[mode])
@@ -165,7 +170,7 @@ def study(train: association.EvalSet, heldout, modes, scfg, log=print) -> dict:
     fits = {}
     for name, frames_per_clip in (('pair-trained', 2), ('clip-trained', c.clip_frames)):
       fits[name] = fit(data, cfg, mode, frames_per_clip, c.steps, c.lr, c.merge,
-                       c.max_detections if mode == 'scene' else None)
+                       c.max_detections if mode == 'scene' else None, c.straight_through)
       log(f'{mode} {name}: {json.dumps(fits[name])}')
     report['fits'][mode] = fits
     matched = association.matched_weights(noise)
@@ -206,7 +211,7 @@ def run(args) -> int:
   and the same name .md, prints the tables."""
   scfg = study_config.get_config()
   c = scfg.clip_association
-  c.update(clip_frames=args.clip_frames, steps=args.steps,
+  c.update(clip_frames=args.clip_frames, steps=args.steps, straight_through=args.straight_through,
            train_seeds=tuple(args.train_seeds), seeds=tuple(args.seeds))
   log = lambda s: print(s, file=sys.stderr, flush=True)
   synth = nuscenes_reader.load_nuscenes(args.version, args.synth)
