@@ -147,7 +147,8 @@ def _add_viz(p: argparse.ArgumentParser) -> None:
 
 
 def _add_bench(p: argparse.ArgumentParser) -> None:
-  p.add_argument('what', choices=('data', 'model', 'track', 'train', 'eval', 'forward_vs_torch'))
+  p.add_argument('what', choices=('data', 'model', 'track', 'train', 'eval', 'forward_vs_torch',
+                                   'clip'))
   p.add_argument('--json', help='write the flat figures to this file')
   p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
 

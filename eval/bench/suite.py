@@ -7,6 +7,8 @@ Each benchmark lives in its own module and returns a flat dict of figures:
   track  eval/bench/track.py  the jitted association and the scene scan vs CenterTrack's loop
   train  eval/bench/train.py  examples/s, compile time and peak memory of the jitted train step
   eval   eval/bench/evaluation.py   the devkit's sequential TrackingEval vs the per-class process pool
+  clip   eval/bench/clip.py   the clip loss's gradient through the soft tracker vs the hard scan,
+         per clip length (ms and XLA temporary memory)
   forward_vs_torch   eval/bench/torch_forward.py   our jitted forward vs PyTorch CenterFusion on the
          same imported weights (needs torch; reports forward_vs_torch_skipped without it)
 
@@ -44,6 +46,7 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
               {'frames': 16, 'scene_frames': 10, 'repeats': 4, 'quick': True}),
     'train': ('eval.bench.train', 'bench_train', {'quick': False}, {'quick': True}),
     'eval': ('eval.bench.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
+    'clip': ('eval.bench.clip', 'bench_clip', {}, {'lengths': (2, 4), 'clips': 2, 'repeats': 1}),
     'forward_vs_torch': ('eval.bench.torch_forward', 'bench_forward_vs_torch', {},
                          {'input_wh': (256, 128), 'reps': 1, 'torch_reps': 1}),
 }
