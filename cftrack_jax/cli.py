@@ -75,6 +75,9 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',),
                  help='comma-separated camera channels (default CAM_FRONT)')
   p.add_argument('--seed', type=int, default=0)
+  p.add_argument('--preset', default='default', choices=('default', 'demo'),
+                 help="the world: 'default' (the hard one) or 'demo' (objects within 40 m "
+                 'ahead, sparser, a radar that sees more; README, "The demo")')
 
 
 def _add_convert(p: argparse.ArgumentParser) -> None:
@@ -131,6 +134,9 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
                  help='training time budget in minutes (default 9)')
   p.add_argument('--dataroot', help='use this nuScenes dataroot instead of synthetic data')
   p.add_argument('--version', default='v1.0-mini')
+  p.add_argument('--world', default='default', choices=('default', 'demo'),
+                 help="the synthetic world's preset: 'default' (cftrack synth's) or 'demo' "
+                 '(nearer, sparser, a radar that sees more; written to WORKDIR/data_demo)')
 
 
 def _add_viz(p: argparse.ArgumentParser) -> None:
@@ -243,6 +249,10 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--every', type=int, default=600, help='steps between scored checkpoints')
   q.add_argument('--override', action='append', default=[], metavar='KEY=VALUE',
                  help='a config override, e.g. fusion.radar=False or data.input_w=320 (repeat)')
+  q.add_argument('--preset', default='default', choices=('default', 'demo'),
+                 help="the synthetic world's preset (WORKDIR/world or WORKDIR/world_demo)")
+  q.add_argument('--dataroot', default=None,
+                 help='train and score on this synthetic world instead (mini_train, mini_val)')
 
   q = studies['radar-depth']
   q.add_argument('--checkpoint', required=True, help='a training run folder (cftrack train)')

@@ -6,7 +6,11 @@
     evaluate with the devkit (TrackingEval, DetectionEval) and the association ablation
     draw one scene (camera + bird's-eye view)          -> WORKDIR/pictures
 
-With --dataroot the same steps run on real nuScenes (--version v1.0-trainval / v1.0-mini).
+The world is the synthetic world's default preset; --world demo writes its demo preset
+(synth_world.PRESETS['demo']: objects within 40 m ahead, sparser parking and works, a radar that
+returns from more objects with less clutter) into WORKDIR/data_demo instead (README, "The
+demo": measured, it does not lift the demo enough to be its default). With --dataroot the same
+steps run on real nuScenes (--version v1.0-trainval / v1.0-mini).
 Every step is resumable: rerunning the demo reuses the finished data, cache and checkpoints.
 """
 
@@ -35,25 +39,33 @@ SYNTH_SAMPLES = 20
 # of it (configs/synthetic_small.py), rather than on the time budget, which guards slow or busy
 # machines: a 2-core CPU shared with other work made 731 steps in 9 minutes.
 TOTAL_STEPS = 900
+# The synthetic world's preset the demo writes (synth_world.PRESETS): 'default' or 'demo'.
+WORLD = 'default'
 
 
 def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None = None,
          version: str = 'v1.0-mini', total_steps: int = TOTAL_STEPS, synth_kw: dict | None = None,
-         overrides: tuple[str, ...] = ()) -> dict:
-  """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}."""
+         overrides: tuple[str, ...] = (), world: str = WORLD) -> dict:
+  """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths'}.
+
+  world: the synthetic world's preset ('default': WORKDIR/data, WORKDIR/cache; 'demo':
+    WORKDIR/data_demo, WORKDIR/cache_demo); unused with `dataroot`.
+  """
   t_start = time.perf_counter()
   work = pathlib.Path(workdir)
-  data = pathlib.Path(dataroot) if dataroot else work / 'data'
+  suffix = '' if dataroot or world == 'default' else f'_{world}'
+  data = pathlib.Path(dataroot) if dataroot else work / f'data{suffix}'
   if not dataroot and not (data / 'v1.0-mini' / 'scene.json').exists():
     kw = dict(scenes=SYNTH_SCENES, samples_per_scene=SYNTH_SAMPLES, cameras=('CAM_FRONT',),
-              seed=0)
+              seed=0, preset=world)
     kw.update(synth_kw or {})
-    print(f'[demo] writing the synthetic world ({kw["scenes"]} scenes) to {data}')
+    print(f'[demo] writing the synthetic world ({kw["scenes"]} scenes, preset '
+          f'{kw["preset"]}) to {data}')
     synth.write_dataset(data, **kw)
 
   cfg = synthetic_small.get_config()  # the installed configs package: works from any folder
   cfg.dataroot, cfg.version = str(data), version
-  cfg.cache_dir = str(work / 'cache')
+  cfg.cache_dir = str(work / f'cache{suffix}')
   cfg.total_steps = total_steps
   cfg.train.max_minutes = minutes
   cfg = config_util.apply_overrides(cfg, list(overrides))
@@ -92,7 +104,7 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
              paths=dict(workdir=str(work), results=str(results),
                         loss_curve=str(work / 'train' / 'loss_curve.png'),
                         pictures=str(work / 'pictures'), video=str(pictures.get('video'))),
-             minutes=(time.perf_counter() - t_start) / 60)
+             minutes=(time.perf_counter() - t_start) / 60, world=None if dataroot else world)
   (work / 'demo.json').write_text(json.dumps(out, indent=1, default=str) + '\n')
   return out
 
@@ -106,8 +118,10 @@ def summary(out: dict) -> str:
   steps = max([json.loads(line)['step'] for line in log if '"train"' in line] or [0])
   tracker = json.loads((train_dir / 'config.json').read_text())['track']
   rows = {r['group']: r for r in m.get('radar_depth', [])}
+  world = out.get('world')
+  where = f"the synthetic world's {world} preset" if world else 'the'
   lines = [
-      f"What ran: configs/synthetic_small.py trained {steps} steps on the "
+      f"What ran: configs/synthetic_small.py trained {steps} steps on {where} "
       'training scenes, then tracked the held-out scenes (mini_val) with the paper config\'s '
       f"tracker ({tracker['mode']} mode, {tracker['num_slots']} track slots); "
       f"{out['minutes']:.1f} minutes in all.",
@@ -129,6 +143,7 @@ def summary(out: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-  out = demo(args.workdir, args.minutes, args.dataroot, args.version)
+  out = demo(args.workdir, args.minutes, args.dataroot, args.version,
+             world=getattr(args, 'world', WORLD))
   print('\n[demo] done. In short:\n' + summary(out))
   return 0

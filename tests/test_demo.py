@@ -94,3 +94,15 @@ def test_demo_curve_scores_every_checkpoint(synth_root, tmp_path):
                                                       jax.tree.leaves(last)))
   with pytest.raises(ckpt_lib.CheckpointError, match=r'no checkpoint of step 7; it has steps'):
     track_lib.load_variables(str(tmp_path / 'tiny' / 'train'), step=7)
+
+
+def test_demo_world_flag():
+  """`make demo` keeps the default world; `cftrack demo --world demo` asks for the preset, and
+  `cftrack study demo-curve --preset demo` scores on it."""
+  assert demo.WORLD == 'default'
+  parser = cli.build_parser()
+  assert parser.parse_args(['demo']).world == 'default'
+  assert parser.parse_args(['demo', '--world', 'demo']).world == 'demo'
+  args = parser.parse_args(['study', 'demo-curve', '--name', 'x', '--preset', 'demo'])
+  assert args.preset == 'demo' and args.dataroot is None
+  assert demo_curve._suffix('default') == '' and demo_curve._suffix('demo') == '_demo'

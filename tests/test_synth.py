@@ -26,6 +26,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
 
 from cftrack_jax.data import synth, synth_radar, synth_render, synth_world
+from cftrack_jax.cli import main as cli_main
 from tests.conftest import ROOT, SYNTH_KW
 
 ALL_STATES = dict(invalid_states=list(range(18)), dynprop_states=list(range(8)),
@@ -349,3 +350,47 @@ def test_other_cameras_render(tmp_path):
     assert np.all(visible <= full * 1.05 + 64)
     seen += visible > 0
   assert np.all(seen <= len(cams)) and (seen > 0).sum() > 20  # the six views cover most agents
+
+
+def test_demo_preset_is_nearer_sparser_with_a_radar_that_sees_more(tmp_path):
+  """`preset='demo'`: agents within max_ahead, every class still present, fewer agents than the
+  default world's same scene, more radar returns per object and less clutter; deterministic."""
+  demo = synth_world.PRESETS['demo']
+  assert synth_world.PRESETS['default'] == synth_world.Preset()   # the default world's settings
+  with pytest.raises(ValueError, match='--preset'):
+    synth_world.build_world(0, 3, 0, 'easy')
+  samples, radar = 20, synth_radar.Radar('RADAR_FRONT', 0.0, np.array([3.4, 0.0, 0.5]))
+  classes, counts = set(), {'default': [], 'demo': []}
+  hits = {'default': [], 'demo': []}
+  for i in range(4):
+    times = 0.5 * np.arange(samples)
+    for name in ('default', 'demo'):
+      w = synth_world.build_world(i, samples, 0, name)
+      assert w.preset == synth_world.PRESETS[name]
+      counts[name].append(w.num_agents)
+      sweeps = synth_radar.simulate(w, radar, times, np.random.default_rng(i))
+      owners = np.concatenate([o for _, o in sweeps])
+      ahead = synth_world.ahead_distance(w, times)   # [T,A]
+      seen = (ahead > 5) & (ahead < 30)   # in front, in the radar's near scan
+      per_obj = np.bincount(owners[owners >= 0], minlength=w.num_agents)
+      hits[name].append((per_obj.sum() / max(seen.sum(), 1), np.mean(owners < 0)))
+      if name == 'demo':
+        assert ahead.max() < demo.max_ahead
+        classes |= set(w.cls.tolist())
+    w2 = synth_world.build_world(i, samples, 0, 'demo')
+    np.testing.assert_array_equal(w2.paths, w.paths)
+    np.testing.assert_array_equal(w2.cls, w.cls)
+  assert classes == set(range(len(synth_world.CLASS_NAMES)))   # all 10 detection classes
+  assert all(d < f for d, f in zip(counts['demo'], counts['default']))
+  per_obj = {k: np.mean([h[0] for h in v]) for k, v in hits.items()}
+  clutter = {k: np.mean([h[1] for h in v]) for k, v in hits.items()}
+  assert per_obj['demo'] > 1.5 * per_obj['default']
+  assert clutter['demo'] < 0.5 * clutter['default']
+  # The CLI's --preset writes the same dataset as the API, and a different one from the default.
+  assert cli_main(['synth', '--out', str(tmp_path / 'cli'), '--scenes', '2',
+                   '--samples-per-scene', '3', '--preset', 'demo']) == 0
+  synth.write_dataset(tmp_path / 'api', scenes=2, samples_per_scene=3, preset='demo')
+  synth.write_dataset(tmp_path / 'def', scenes=2, samples_per_scene=3)
+  table = pathlib.Path('v1.0-mini') / 'sample_annotation.json'
+  assert (tmp_path / 'cli' / table).read_bytes() == (tmp_path / 'api' / table).read_bytes()
+  assert (tmp_path / 'def' / table).read_bytes() != (tmp_path / 'api' / table).read_bytes()

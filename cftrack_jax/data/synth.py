@@ -29,7 +29,14 @@ default filters, both 0 for objects that no written camera sees, so the devkit's
 (which drops boxes with no points) scores only what the cameras could detect. Key-frame
 cameras and LIDAR_TOP share the sample's timestamp; LIDAR_TOP files are a few hundred ground
 points (the devkit's evaluation reads the LIDAR_TOP ego pose). Everything is a deterministic
-function of the seed; `synth_world.build_world(i, samples, seed)` rebuilds scene i's ground truth.
+function of the seed (and the preset); `synth_world.build_world(i, samples, seed, preset)`
+rebuilds scene i's ground truth.
+
+`--preset demo` writes the demo's easier world instead (synth_world.PRESETS['demo']): only the
+agents that stay within 40 m ahead of the ego, half-empty parking strips, spaced cones and
+barriers, a slower ego, and a radar whose returns sit on more objects (every class at least as
+reflective as a car's 0.8, twice the returns) with a third of the roadside clutter, a third of
+the ghosts and a third of the multipath behind nearer objects. The default world is unchanged.
 """
 
 from __future__ import annotations
@@ -219,7 +226,7 @@ def _map_mask(world: sw.World, res: float = 1.0) -> np.ndarray:
 
 
 def write_dataset(out, scenes: int = 10, samples_per_scene: int = 20, cameras=('CAM_FRONT',),
-                  seed: int = 0, length_spread: int = 1) -> pathlib.Path:
+                  seed: int = 0, length_spread: int = 1, preset: str = 'default') -> pathlib.Path:
   """Writes the synthetic world as a nuScenes dataset under `out` and returns its path.
 
   Args:
@@ -229,15 +236,18 @@ def write_dataset(out, scenes: int = 10, samples_per_scene: int = 20, cameras=('
     cameras: camera channels to render (CAM_FRONT, CAM_FRONT_LEFT, ..., CAM_BACK).
     seed: everything (world, images, radar, tokens) is a deterministic function of it.
     length_spread: scenes differ in length by up to this many key frames (0: all equal).
+    preset: 'default' (the world described above) or 'demo' (synth_world.PRESETS: objects
+      within 40 m ahead, sparser parking and works, a radar that sees more with less clutter).
   """
-  return _Writer(out, cameras, seed).write(scenes, samples_per_scene, length_spread)
+  return _Writer(out, cameras, seed, preset).write(scenes, samples_per_scene, length_spread)
 
 
 class _Writer:
   """Accumulates the 13 tables while writing the sensor files of each scene."""
 
-  def __init__(self, out, cameras, seed: int):
+  def __init__(self, out, cameras, seed: int, preset: str = 'default'):
     self.out, self.seed, self.tok = pathlib.Path(out), seed, Tokens(seed)
+    self.preset = sw.get_preset(preset).name
     self.cameras = tuple(cameras)
     if not self.cameras:
       raise ValueError('--cameras: need at least one camera channel')
@@ -302,7 +312,7 @@ class _Writer:
 
   def _scene(self, i: int, name: str, n_samples: int):
     tok, tables, out = self.tok, self.tables, self.out
-    world = sw.build_world(i, n_samples, self.seed)
+    world = sw.build_world(i, n_samples, self.seed, self.preset)
     rng = np.random.default_rng([self.seed, i, 23])
     logfile = f'synth-{self.seed}-{i:03d}'
     t0_us = 1_530_000_000_000_000 + (self.seed % 1000) * 10_000_000_000 + i * 100_000_000
@@ -419,7 +429,7 @@ def run(args) -> int:
   """CLI entry: writes the dataset and prints a short summary."""
   start = time.time()
   try:
-    writer = _Writer(args.out, tuple(args.cameras), args.seed)
+    writer = _Writer(args.out, tuple(args.cameras), args.seed, args.preset)
     out = writer.write(args.scenes, args.samples_per_scene, args.length_spread)
   except ValueError as e:
     print(f'cftrack synth: {e}')
@@ -431,5 +441,6 @@ def run(args) -> int:
   print(f'cftrack synth: {len(names)} scenes ({n_train} mini_train, {n_val} mini_val), '
         f'{s["samples"]} samples, {s["annotations"]} annotations, {s["radar_points"]} key-frame '
         f'radar points ({kept:.0%} pass the default filters) in {s["sweeps"]} radar sweeps, '
-        f'cameras {",".join(args.cameras)} -> {out} ({time.time() - start:.1f} s)')
+        f'cameras {",".join(args.cameras)}, world preset {args.preset} -> {out} '
+        f'({time.time() - start:.1f} s)')
   return 0

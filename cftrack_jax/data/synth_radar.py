@@ -15,6 +15,8 @@ A sweep is simulated in the radar's own frame (x forward, y left) at the sweep's
    frame, with Doppler noise.
 5. Clutter: static roadside reflectors (poles, rails) return with some probability, and ghost
    points (static, behind the roadside, mostly flagged invalid by the sensor) are added.
+   The rates of steps 2, 3 and 5 are the world's preset's (synth_world.Preset: the default
+   world's, or the demo world's radar that sees more with less clutter).
 6. The sensor's flags follow the motion: dyn_prop 0 moving / 2 oncoming / 6 crossing moving /
    1 or 3 or 5 stationary / 7 stopped; ambig_state 3 for most; invalid_state 0 for most, else a
    real ARS 408 code; rcs in dBsm by class. The devkit's default filters (invalid_state 0,
@@ -112,7 +114,9 @@ def simulate(world: sw.World, radar: Radar, times: np.ndarray, rng: np.random.Ge
   facing = -np.sum(normal * mid, -1) / np.maximum(np.linalg.norm(mid, axis=-1), 1e-9)  # cos(incid.)
   weight = np.where(facing > 0, length * facing, 0.0)  # [T,A,4]
   outline = weight.sum(-1)
-  lam = _GAIN[world.cls] * (0.8 + 0.45 * outline) * np.sqrt(25.0 / np.maximum(rng_c, 12.0))
+  pre = world.preset  # the world's radar settings (synth_world.Preset)
+  gain = np.maximum(_GAIN, pre.radar_min_gain) * pre.radar_gain
+  lam = gain[world.cls] * (0.8 + 0.45 * outline) * np.sqrt(25.0 / np.maximum(rng_c, 12.0))
   counts = np.where(in_view, rng.poisson(lam), 0)
   flat = np.repeat(np.arange(n_t * n_obj), counts.ravel())
   ti, owner = flat // n_obj, flat % n_obj
@@ -120,7 +124,7 @@ def simulate(world: sw.World, radar: Radar, times: np.ndarray, rng: np.random.Ge
   cum = np.cumsum(weight[ti, owner], -1) / np.maximum(outline[ti, owner], 1e-9)[:, None]
   e = np.minimum((rng.random(k)[:, None] > cum).sum(1), 3)
   f = rng.random(k)[:, None]
-  depth = np.abs(rng.normal(0.0, 0.12, k))[:, None]
+  depth = np.abs(rng.normal(0.0, pre.radar_inset, k))[:, None]
   pts = a[ti, owner, e] + f * edge[ti, owner, e] - depth * normal[ti, owner, e]
 
   # Occlusion by nearer objects of the same sweep (azimuth intervals of their corners).
@@ -130,16 +134,16 @@ def simulate(world: sw.World, radar: Radar, times: np.ndarray, rng: np.random.Ge
   p_r, p_az = np.linalg.norm(pts, axis=1), np.arctan2(pts[:, 1], pts[:, 0])
   blocker = (in_view[ti] & (p_az[:, None] > lo[ti]) & (p_az[:, None] < hi[ti])
              & (near[ti] < p_r[:, None] - 0.5) & (np.arange(n_obj)[None] != owner[:, None]))
-  keep = ~blocker.any(1) | (rng.random(k) < 0.15)
+  keep = ~blocker.any(1) | (rng.random(k) < pre.multipath)
   ti, owner, p_r, p_az = ti[keep], owner[keep], p_r[keep], p_az[keep]
 
   # Clutter: static roadside reflectors (each returns with some probability) and ghosts.
   refl = to_sensor(np.broadcast_to(world.reflectors, (n_t,) + world.reflectors.shape))  # [T,P,2]
   r_r, r_az = np.linalg.norm(refl, axis=-1), np.arctan2(refl[..., 1], refl[..., 0])
   seen = ((refl[..., 0] > 0) & (np.abs(r_az) < NEAR_FOV) & (r_r < NEAR_RANGE)
-          & (rng.random(r_r.shape) < 0.3))
+          & (rng.random(r_r.shape) < pre.reflector_p))
   r_t = np.nonzero(seen)[0]
-  n_ghost = rng.poisson(1.5, n_t) + 1  # at least one point per sweep
+  n_ghost = rng.poisson(pre.ghost_rate, n_t) + 1  # at least one point per sweep
   g_t = np.repeat(np.arange(n_t), n_ghost)
   g_r = rng.uniform(8.0, NEAR_RANGE, len(g_t))
   g_az = rng.uniform(-NEAR_FOV, NEAR_FOV, len(g_t))

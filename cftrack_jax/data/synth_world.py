@@ -20,6 +20,9 @@ Unannotated scenery: poles along the roadside (the radar's static reflectors) an
 behind the sidewalks. What makes association hard is deliberate: pairs of identical neighbours
 (same class, same colour, side by side), crossings at different depths (pedestrians in front of
 traffic), occlusions (parked rows, big vehicles), objects entering and leaving the view.
+
+A `Preset` (PRESETS) sets the numbers behind this: 'default' is the world above, 'demo' an
+easier one for the CPU demo (nearer, sparser, a radar that sees more); see PRESETS['demo'].
 """
 
 from __future__ import annotations
@@ -69,6 +72,70 @@ CLASSES = {
 CLASS_NAMES = tuple(CLASSES)  # detection names, in a fixed order
 
 
+@dataclasses.dataclass(frozen=True)
+class Preset:
+  """What a world holds and how its radar sees it: `PRESETS['default']`, the hard world of
+  `cftrack synth`, or `PRESETS['demo']`, a nearer, sparser world whose radar sees more.
+
+  World:
+    v_ego: (low, high) ego speed, m/s (uniform).
+    ahead: factor on the distances ahead of the ego at which the set pieces start (junction,
+      oncoming traffic, works zone, walking group, parked cycles).
+    far: parked rows and standing pedestrians fill the road up to the ego's last position + far.
+    park_fill: probability that a parking slot holds a vehicle.
+    park_car: probability that a parked vehicle is a car (else a truck or a trailer).
+    cone_gap, barrier_gap: spacing of the works zone's cones and barriers along the road, m.
+    max_ahead: agents that are ever farther ahead of the ego than this at a key frame (m, along
+      the ego's heading) are left out of the scene (inf: none).
+  Radar (synth_radar.simulate):
+    radar_gain: factor on the expected number of returns of every object.
+    radar_min_gain: floor of the class reflectivity (synth_radar._GAIN) before that factor.
+    radar_inset: how far inside the body a return lies, m (the std of a half-normal).
+    reflector_p: probability that a roadside reflector in view returns in a sweep.
+    ghost_rate: mean number of ghost points per sweep (one more always, so a sweep is never empty).
+    multipath: probability that a return behind a nearer object survives.
+  """
+  name: str = 'default'
+  v_ego: tuple[float, float] = (4.0, 11.0)
+  far: float = 60.0
+  park_fill: float = 0.75
+  park_car: float = 0.8
+  cone_gap: float = 3.5
+  barrier_gap: float = 2.6
+  ahead: float = 1.0
+  max_ahead: float = float('inf')
+  radar_gain: float = 1.0
+  radar_min_gain: float = 0.0
+  radar_inset: float = 0.12
+  reflector_p: float = 0.3
+  ghost_rate: float = 1.5
+  multipath: float = 0.15
+
+
+PRESETS = {
+    'default': Preset(),
+    # The demo's world: set pieces (junction, oncoming traffic, works, walking group, parked
+    # cycles) start at half the distance, and agents that are ever more than 40 m ahead are left
+    # out (objects larger in the image, depths within reach of a 224x128 network); a slower ego
+    # (the scene stays populated); parking strips half full, more trucks and trailers among the
+    # parked cars, spaced cones and barriers (fewer shared peaks); a radar that returns from
+    # every class at least as often as from a car's 0.8 reflectivity, twice as much, from up to
+    # ~0.5 m inside the body (inside the frustum's depth window), with a third of the clutter.
+    'demo': Preset(name='demo', v_ego=(3.0, 7.0), far=25.0, park_fill=0.45, park_car=0.6,
+                   cone_gap=6.0, barrier_gap=3.4, ahead=0.5, max_ahead=40.0, radar_gain=2.0,
+                   radar_min_gain=0.8, radar_inset=0.5, reflector_p=0.1, ghost_rate=0.5,
+                   multipath=0.05),
+}
+
+
+def get_preset(name: str) -> Preset:
+  """The preset called `name` ('default' or 'demo')."""
+  if name not in PRESETS:
+    raise ValueError(f'--preset: unknown world preset {name!r}; choose from '
+                     f'{", ".join(PRESETS)}')
+  return PRESETS[name]
+
+
 @dataclasses.dataclass
 class World:
   """One scene: ego path, agent paths and speed profiles (all float64, A agents, S path samples).
@@ -85,6 +152,7 @@ class World:
       reflectors' poles, kind 1 buildings behind the sidewalks.
     junction: arc length of the side road's crossing on the main road (metres).
     light: per-scene lighting (sun direction, ambient, sky colours, exposure).
+    preset: the Preset the world was built with (its radar settings drive synth_radar).
   """
   duration: float
   road: np.ndarray
@@ -100,6 +168,7 @@ class World:
   scenery: np.ndarray
   light: dict
   junction: float = 0.0
+  preset: Preset = Preset()
 
   @property
   def num_agents(self) -> int:
@@ -236,11 +305,15 @@ def _light(rng):
       noise=rng.uniform(3.0, 7.0))
 
 
-def build_world(scene_index: int, samples: int, seed: int) -> World:
-  """Builds scene `scene_index` of the world of `seed` ((samples - 1) / 2 seconds long)."""
+def build_world(scene_index: int, samples: int, seed: int, preset: str = 'default') -> World:
+  """Builds scene `scene_index` of the world of `seed` ((samples - 1) / 2 seconds long).
+
+  preset: 'default' or 'demo' (PRESETS); the default world does not depend on the other presets.
+  """
+  pre = get_preset(preset)
   rng = np.random.default_rng([seed, scene_index, 7])
   duration = 0.5 * (samples - 1)
-  v_ego = rng.uniform(4.0, 11.0)
+  v_ego = rng.uniform(*pre.v_ego)
   # Main road: 60 m run-up behind the ego, then straights and gentle curves.
   n_road = int((120 + 60 + v_ego * duration + 160) / DS)
   kappa = np.zeros(n_road)
@@ -258,7 +331,7 @@ def build_world(scene_index: int, samples: int, seed: int) -> World:
   b = _Builder(rng, length)
 
   b.add('car', offset(road, -1.5 * LANE), s0=s_ego, v0=v_ego, size=(1.73, 4.08, 1.56))
-  s_x = _populate(b, rng, road, s_ego, s_end, v_ego, duration)
+  s_x = _populate(b, rng, road, s_ego, s_end, v_ego, duration, pre)
   cross = along(road, s_x, 0.0)
   nrm = np.array([-np.sin(cross[2]), np.cos(cross[2])])
   side = np.stack([cross[:2] - 60 * nrm, cross[:2] + 60 * nrm])
@@ -282,7 +355,7 @@ def build_world(scene_index: int, samples: int, seed: int) -> World:
       s += length + rng.uniform(2, 12)
 
   rows = b.rows
-  return World(
+  world = World(
       duration=duration, road=road, side=side,
       paths=np.stack([r['path'] for r in rows]),
       profile=np.array([r['profile'] for r in rows], float),
@@ -291,11 +364,34 @@ def build_world(scene_index: int, samples: int, seed: int) -> World:
       color=np.array([r['color'] for r in rows[1:]], float),
       parked=np.array([r['parked'] for r in rows[1:]]),
       rider=np.array([r['rider'] for r in rows[1:]]),
-      reflectors=refl, scenery=np.array(scenery, float), light=_light(rng), junction=s_x)
+      reflectors=refl, scenery=np.array(scenery, float), light=_light(rng), junction=s_x,
+      preset=pre)
+  return _keep_near(world, samples, pre.max_ahead) if np.isfinite(pre.max_ahead) else world
 
 
-def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
+def ahead_distance(world: World, times) -> np.ndarray:
+  """[T,A] distance of each agent's centre ahead of the ego along its heading at times [T]."""
+  xy, yaw, _, _ = world.states(np.asarray(times, float))
+  fwd = np.stack([np.cos(yaw[:, 0]), np.sin(yaw[:, 0])], -1)  # [T,2]
+  return np.einsum('tad,td->ta', xy[:, 1:] - xy[:, :1], fwd)
+
+
+def _keep_near(world: World, samples: int, max_ahead: float) -> World:
+  """The world without the agents that are farther than max_ahead ahead at some key frame."""
+  keep = ahead_distance(world, 0.5 * np.arange(samples)).max(0) < max_ahead  # [A]
+  rows = np.r_[True, keep]  # the ego stays
+  return dataclasses.replace(
+      world, paths=world.paths[rows], profile=world.profile[rows], cls=world.cls[keep],
+      size=world.size[keep], color=world.color[keep], parked=world.parked[keep],
+      rider=world.rider[keep])
+
+
+def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration,
+              pre: Preset = PRESETS['default']) -> float:
   """Adds the scene's agents around the ego's stretch [s_ego, s_end]; returns the junction's s.
+
+  `pre` sets how far ahead the set pieces start, how far the parked rows reach and how full they
+  are, and the works zone's spacing.
 
   The ego drives the outer (right) lane. Agents do not react to each other; their lanes, speeds
   and spacings are chosen so that bodies rarely interpenetrate within a scene.
@@ -305,7 +401,8 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
   back = road[::-1].copy()
   back[:, 2] += np.pi
   total = (len(road) - 1) * DS
-  far = s_end + 60.0
+  far = s_end + pre.far
+  ahead = pre.ahead  # scales how far ahead of the ego the scene's set pieces start
   busy = []  # occupied stretches of the right verge (bus stop, works), no parking there
 
   def rev(s):  # arc length on the reversed road of main-road arc length s
@@ -313,7 +410,7 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
 
   # Lead car in the ego lane; the junction with the side road ahead.
   b.add('car', offset(road, lane_o), s0=s_ego + u(18, 30), v0=v_ego * u(0.95, 1.05))
-  s_x = s_ego + max(u(45, 60), 0.6 * (s_end - s_ego))
+  s_x = s_ego + ahead * max(u(45, 60), 0.6 * (s_end - s_ego))
   # Identical neighbours side by side (same class, size and colour), pulling away.
   twin_col = CLASSES['car'].palette[rng.integers(len(CLASSES['car'].palette))]
   twin_size = np.array(CLASSES['car'].size) * u(0.95, 1.05, 3)
@@ -326,14 +423,14 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
   b.add('motorcycle', offset(road, lane_l), s0=s_ego - u(25, 35), v0=v_ego + u(5, 8))
   b.add('truck', offset(road, lane_l), s0=s_ego + u(22, 30), v0=v_ego * u(1.0, 1.05))
   # Oncoming traffic in both lanes (passes the ego and leaves the view).
-  v_on, d0 = u(7, 12), s_ego + u(30, 50)
+  v_on, d0 = u(7, 12), s_ego + ahead * u(30, 50)
   for k, name in enumerate(('car', 'motorcycle', 'car')):
-    b.add(name, offset(back, lane_l), s0=rev(d0 + 28 * k + u(-3, 3)), v0=v_on)
-  v_on, d0 = u(6, 10), s_ego + u(50, 80)
+    b.add(name, offset(back, lane_l), s0=rev(d0 + ahead * 28 * k + u(-3, 3)), v0=v_on)
+  v_on, d0 = u(6, 10), s_ego + ahead * u(50, 80)
   b.add('bus', offset(back, -5.0), s0=rev(d0), v0=v_on)
-  truck = b.add('truck', offset(back, -5.0), s0=rev(d0 + 35), v0=v_on)  # towing a trailer
+  truck = b.add('truck', offset(back, -5.0), s0=rev(d0 + ahead * 35), v0=v_on)  # with a trailer
   gap = 0.5 * (b.rows[truck]['size'][1] + CLASSES['trailer'].size[1]) + 0.6
-  b.add('trailer', offset(back, -5.0), s0=rev(d0 + 35 + gap), v0=v_on)
+  b.add('trailer', offset(back, -5.0), s0=rev(d0 + ahead * 35 + gap), v0=v_on)
   # A car turning left off the inner lane into the side road, one turning in from the side road.
   r = 9.0
   s_a = s_x + LANE / 2 - r
@@ -362,7 +459,7 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
           v0=u(0.9, 1.4))
   # Left sidewalk: a group walking in identical clothes; standing pedestrians on both sides.
   grp_col = CLASSES['pedestrian'].palette[rng.integers(5)]
-  s_grp = s_ego + u(15, 40)
+  s_grp = s_ego + ahead * u(15, 40)
   for k in range(2):
     b.add('pedestrian', offset(road, WALK + 0.7 * k), s0=s_grp + 0.3 * k, v0=1.2, color=grp_col)
   stand = [s_ego + u(5, far - s_ego - 20) for _ in range(rng.integers(2, 5))]
@@ -373,19 +470,22 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
   busy.append((s_bus - 8, s_bus + v_bus ** 2 / 5 + v_bus + 20))
   # Cyclists at the road edges, parked cycles without rider on the sidewalks.
   b.add('bicycle', offset(road, -6.6), s0=s_ego + u(8, 25), v0=u(3.5, 5.5))
-  b.add('bicycle', offset(back, -6.6), s0=rev(s_ego + u(40, 70)), v0=u(3.5, 5.0))
+  b.add('bicycle', offset(back, -6.6), s0=rev(s_ego + ahead * u(40, 70)), v0=u(3.5, 5.0))
   for name in ('bicycle', 'bicycle', 'motorcycle'):
-    b.static(name, along(road, s_ego + u(5, 50), 10.4) + np.r_[0, 0, np.pi / 2 + u(-0.2, 0.2)],
-             parked=True, rider=False)
+    b.static(name, along(road, s_ego + ahead * u(5, 50), 10.4)
+             + np.r_[0, 0, np.pi / 2 + u(-0.2, 0.2)], parked=True, rider=False)
   # Works on the right verge: cones along the road edge, barriers, a slow construction vehicle.
-  s_cz = s_ego + u(12, 25) + 0.3 * v_ego * duration
+  s_cz = s_ego + ahead * u(12, 25) + ahead * 0.3 * v_ego * duration
   n_cone, n_bar = rng.integers(6, 10), rng.integers(3, 6)
   for k in range(n_cone):
-    b.static('traffic_cone', along(road, s_cz + 3.5 * k, -7.3) + np.r_[0, 0, u(-np.pi, np.pi)])
+    b.static('traffic_cone', along(road, s_cz + pre.cone_gap * k, -7.3)
+             + np.r_[0, 0, u(-np.pi, np.pi)])
   for k in range(n_bar):
-    b.static('barrier', along(road, s_cz + 3 + 2.6 * k, -8.4) + np.r_[0, 0, u(-0.1, 0.1)])
-  b.add('construction_vehicle', offset(road, -10.2), s0=s_cz + 3 + 2.6 * n_bar + 4, v0=u(0.0, 1.0))
-  busy.append((s_cz - 5, s_cz + 3.5 * n_cone + 25))
+    b.static('barrier', along(road, s_cz + 3 + pre.barrier_gap * k, -8.4)
+             + np.r_[0, 0, u(-0.1, 0.1)])
+  b.add('construction_vehicle', offset(road, -10.2), s0=s_cz + 3 + pre.barrier_gap * n_bar + 4,
+        v0=u(0.0, 1.0))
+  busy.append((s_cz - 5, s_cz + pre.cone_gap * n_cone + 25))
   busy.append((s_x - 14, s_x + 14))
   s_tr = s_ego + u(8, 30)  # a parked trailer on the left
   b.static('trailer', along(road, s_tr, PARK + 0.3) + np.r_[0, 0, np.pi + u(-0.03, 0.03)],
@@ -403,8 +503,9 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration) -> float:
       if hit:
         s = max(hit)
         continue
-      if rng.random() < 0.75:
-        name = 'car' if rng.random() < 0.8 else ('truck' if rng.random() < 0.5 else 'trailer')
+      if rng.random() < pre.park_fill:
+        name = ('car' if rng.random() < pre.park_car
+                else ('truck' if rng.random() < 0.5 else 'trailer'))
         half = 0.5 * CLASSES[name].size[1]
         col = row_col if (name == 'car' and rng.random() < 0.5) else None
         heading = 0.0 if sign < 0 else np.pi

@@ -12,7 +12,9 @@ into WORKDIR/NAME/curve.json (and a line per checkpoint on stdout). The learning
 2/3 of S (the config's lr_steps), so a curve shows the whole schedule of an S-step run, not the
 early part of a longer one. The world is written once into WORKDIR/world and shared by every
 curve, as the demo's (10 scenes of about 20 key frames, CAM_FRONT, seed 0). A rerun resumes the
-training and re-scores every checkpoint. These are the runs behind the README's demo section.
+training and re-scores every checkpoint. `--preset demo` uses the demo preset's world instead
+(WORKDIR/world_demo and WORKDIR/cache_demo, synth_world.PRESETS['demo']); `--dataroot D` any
+synthetic world. These are the runs behind the README's demo section.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 
 from configs import synthetic_small
 from cftrack_jax.data import nuscenes_reader
@@ -33,12 +36,18 @@ from train import trainer
 VERSION = 'v1.0-mini'
 
 
-def _world(workdir: pathlib.Path) -> pathlib.Path:
+def _suffix(preset: str) -> str:
+  """'' for the default world (WORKDIR/world, WORKDIR/cache), '_demo' for the demo preset's."""
+  return '' if preset == 'default' else f'_{preset}'
+
+
+def _world(workdir: pathlib.Path, preset: str = 'default') -> pathlib.Path:
+  """The demo's synthetic world of `preset`, written once into WORKDIR/world[_PRESET]."""
   from eval import demo  # pylint: disable=g-import-not-at-top
-  data = workdir / 'world'
+  data = workdir / f'world{_suffix(preset)}'
   if not (data / VERSION / 'scene.json').exists():
     synth.write_dataset(data, scenes=demo.SYNTH_SCENES, samples_per_scene=demo.SYNTH_SAMPLES,
-                        cameras=('CAM_FRONT',), seed=0)
+                        cameras=('CAM_FRONT',), seed=0, preset=preset)
   return data
 
 
@@ -55,31 +64,48 @@ def train_minutes(metrics_jsonl: pathlib.Path, batch_size: int) -> dict[int, flo
   return out
 
 
+def _boxes(results_json: pathlib.Path) -> int:
+  """Number of boxes in a nuScenes results file (0 when it does not exist)."""
+  if not results_json.exists():
+    return 0
+  return sum(len(v) for v in json.loads(results_json.read_text())['results'].values())
+
+
 def _score(cfg, run: pathlib.Path, step: int, data: pathlib.Path, nusc) -> dict:
   """Tracks and evaluates mini_val with the checkpoint of `step`."""
   run_cfg = track_lib.run_config(str(run / 'train'), None, (), str(data), VERSION)
   out = run / f'results_{step}'
   track_lib.track(run_cfg, out, checkpoint=str(run / 'train'), split=cfg.data.val_split,
                   nusc=nusc, step=step)
-  m = evaluate.evaluate(out, data, VERSION, cfg.data.val_split, out_dir=out, nusc=nusc,
+  src = out
+  if not _boxes(out / 'tracking_results.json'):
+    # No track above the thresholds (an early checkpoint): the devkit refuses an empty
+    # submission, so the detections are scored alone and the tracking scores nothing found.
+    src = out / 'detection_only'
+    src.mkdir(exist_ok=True)
+    shutil.copy(out / 'detection_results.json', src / 'detection_results.json')
+  m = evaluate.evaluate(src, data, VERSION, cfg.data.val_split, out_dir=out, nusc=nusc,
                         render=False)
-  t, d = m['tracking'], m['detection']
+  d = m['detection']
+  t = m.get('tracking', dict(amota=0.0, recall=0.0, ids=0))
   return dict(map=d['map'], nds=d['nds'], mate=d['mate'], amota=t['amota'], recall=t['recall'],
               ids=t['ids'])
 
 
 def curve(workdir, name: str, steps: int, every: int, overrides=(),
-          dataroot: str | None = None) -> list[dict]:
+          dataroot: str | None = None, preset: str = 'default') -> list[dict]:
   """Trains (or resumes) WORKDIR/NAME and scores each checkpoint; returns the rows.
 
   dataroot: a synthetic world to use instead of WORKDIR/world (the tests' small one).
+  preset: without dataroot, the world preset ('default': WORKDIR/world and WORKDIR/cache;
+    'demo': WORKDIR/world_demo and WORKDIR/cache_demo).
   """
   workdir = pathlib.Path(workdir)
-  data = pathlib.Path(dataroot) if dataroot else _world(workdir)
+  data = pathlib.Path(dataroot) if dataroot else _world(workdir, preset)
   run = workdir / name
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(data), VERSION
-  cfg.cache_dir = str(workdir / 'cache')
+  cfg.cache_dir = str(workdir / f'cache{_suffix(preset)}')
   cfg.total_steps = steps
   cfg.train.max_minutes = 0.0
   cfg.train.checkpoint_every = every
@@ -96,11 +122,13 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
     rows.append(row)
     print('[demo-curve]', json.dumps(row), flush=True)
   (run / 'curve.json').write_text(json.dumps(dict(name=name, steps=steps, every=every,
-                                                  overrides=list(overrides), rows=rows),
+                                                  overrides=list(overrides), preset=preset,
+                                                  dataroot=str(data), rows=rows),
                                              indent=1) + '\n')
   return rows
 
 
 def run(args: argparse.Namespace) -> int:
-  curve(args.workdir, args.name, args.steps, args.every, tuple(args.override))
+  curve(args.workdir, args.name, args.steps, args.every, tuple(args.override),
+        dataroot=args.dataroot, preset=args.preset)
   return 0
