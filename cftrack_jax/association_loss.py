@@ -28,6 +28,8 @@ import numpy as np
 
 from cftrack_jax import association
 from cftrack_jax import losses
+from cftrack_jax import soft_tracking
+from cftrack_jax import tracking
 from cftrack_jax import types
 from cftrack_jax.data import targets as targets_lib
 
@@ -59,25 +61,43 @@ def weights(params) -> dict[str, jax.Array]:
           'unmatched_cost': v[3]}
 
 
-def _one(params, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types.Boxes,
-         trans_input, aug_scale, pre_dt, input_hw, down_ratio: int):
-  """(summed log-likelihood [], rows []) of one example; outputs {name: [Ho,Wo,C]}.
+def peak_detections(outputs, t: types.Targets, boxes: types.Boxes, trans_input, aug_scale,
+                    input_hw, down_ratio: int) -> types.Detections:
+  """The objects of one example as the tracker would see them: Detections [O] made of the
+  network's outputs {name: [Ho,Wo,C]} at each object's integer peak.
 
-  Positions are in the frame of the tracking target: a detection was at its integer peak plus
-  the predicted displacement, a track at its box centre as render_pre_hm places it (input
-  pixels / down_ratio), both divided by the affine's scale into full-resolution pixels.
+  centre: the peak, bbox: the object's box as the targets map it, both divided by the affine's
+  scale into full-resolution pixels of the augmented image; tracking: the predicted
+  displacement (same units); depth (`dep_sec`, else `dep`) with the scale augmentation undone;
+  velocity; class, valid from the targets; score 1; location 0 (unused without propagation).
   """
   wo = input_hw[1] // down_ratio
   scale = jnp.abs(trans_input[0, 0]) / down_ratio         # output px per full-res px
   ct_int = jnp.stack([t.ind % wo, t.ind // wo], -1).astype(jnp.float32)
   at = lambda name: losses.gather(outputs[name][None], t.ind[None])[0]      # [O,C]
-  prev = (ct_int + at('tracking')) / scale
   depth_head = 'dep_sec' if 'dep_sec' in outputs else 'dep'
   depth = losses.output_depth(at(depth_head)[:, 0]) / aug_scale
-  vel = at('velocity')
-  dets = association.Slots(
-      x=prev[:, 0], y=prev[:, 1], depth=depth, vx=vel[:, 0], vy=vel[:, 1], vz=vel[:, 2],
-      area=jnp.zeros_like(depth), cls=t.cls, valid=t.mask > 0)
+  bbox, _ = targets_lib.map_boxes(boxes.bbox, trans_input, input_hw)
+  o = depth.shape[0]
+  return types.Detections(
+      score=jnp.ones((o,)), cls=t.cls, center=ct_int / scale,
+      bbox=bbox / down_ratio / scale, tracking=at('tracking') / scale, depth=depth,
+      dim=jnp.ones((o, 3)), rot_y=jnp.zeros((o,)), velocity=at('velocity'),
+      attribute=jnp.full((o,), -1, jnp.int32), location=jnp.zeros((o, 3)), valid=t.mask > 0)
+
+
+def _one(params, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types.Boxes,
+         trans_input, aug_scale, pre_dt, input_hw, down_ratio: int):
+  """(summed log-likelihood [], rows []) of one example; outputs {name: [Ho,Wo,C]}.
+
+  Positions are in the frame of the tracking target: a detection was at its integer peak plus
+  the predicted displacement (`peak_detections`), a track at its box centre as render_pre_hm
+  places it (input pixels / down_ratio), both divided by the affine's scale into
+  full-resolution pixels.
+  """
+  scale = jnp.abs(trans_input[0, 0]) / down_ratio         # output px per full-res px
+  dets = association.detection_slots(peak_detections(outputs, t, boxes, trans_input, aug_scale,
+                                                     input_hw, down_ratio))
   bbox, ok = targets_lib.map_boxes(pre_boxes.bbox, trans_input, input_hw)
   pre_ct = jnp.stack([(bbox[:, 0] + bbox[:, 2]) / 2, (bbox[:, 1] + bbox[:, 3]) / 2], -1)
   pre_ct = pre_ct / down_ratio / scale
@@ -125,3 +145,30 @@ def association_loss(params, outputs, targets: types.Targets, batch: types.Batch
       params, outputs, targets, batch.boxes, batch.pre_boxes, batch.frame.trans_input,
       batch.aug_scale, pre_dt)
   return -jnp.sum(ll) / jnp.maximum(jnp.sum(n), 1)
+
+
+def clip_loss(params, outputs, targets: types.Targets, batch: types.Batch, input_hw,
+              down_ratio: int, track_cfg: tracking.TrackConfig) -> jax.Array:
+  """[] the clip loss (soft_tracking.py) of B clips of T frames through the soft tracker.
+
+  outputs: {name: [B*T,Ho,Wo,C]} and targets: Targets [B*T,...] of the flattened clips;
+  batch: types.Batch with leaves [B,T,...] (pipeline clips: one augmentation per clip). Each
+  frame's detections are its objects at their peaks (`peak_detections`), their instances
+  the boxes' track ids; the soft tracker (camera mode, temperature 1, the learned alpha, beta,
+  delta and dustbin) runs over each clip from an empty state, and its loss is averaged over
+  every frame of every clip.
+  """
+  b, t = batch.aug_scale.shape
+  flat = lambda x: x.reshape((b * t,) + x.shape[2:])
+  one = lambda o, tg, bx, tr, s: peak_detections(o, tg, bx, tr, s, input_hw, down_ratio)
+  dets = jax.vmap(one)(outputs, targets, jax.tree.map(flat, batch.boxes),
+                       flat(batch.frame.trans_input), flat(batch.aug_scale))
+  dets = jax.tree.map(lambda x: x.reshape((b, t) + x.shape[1:]), dets)
+  inst = jnp.where(batch.boxes.mask, batch.boxes.track_id, -1)
+  w = weights(params)
+  sw = soft_tracking.SoftWeights(alpha=w['alpha'], beta=w['beta'], delta=w['delta'],
+                                 unmatched_cost=w['unmatched_cost'],
+                                 temperature=jnp.float32(1.0))
+  run = lambda f, d, i: soft_tracking.track_clips(
+      sw, f, d, i, soft_tracking.clip_resets(t, t), track_cfg.replace(propagate=False))[1]
+  return soft_tracking.clip_loss(jax.vmap(run)(batch.frame, dets, inst))

@@ -113,6 +113,9 @@ def get_config() -> ml_collections.ConfigDict:
   w.nuscenes_att = 1.0
   w.rot_ce_masked = False            # True = CenterFusion HEAD (PR #64); False = published
   w.association = 0.0                # > 0: learn alpha, beta, delta (association_loss.py)
+  w.clip_frames = 0                  # >= 2: train on clips of consecutive frames; the
+  #                                    association term is then the clip loss through the soft
+  #                                    tracker (association_loss.clip_loss)
 
   c.decode = dc = ml_collections.ConfigDict()
   dc.K = 100

@@ -111,3 +111,36 @@ def test_train_forward_adds_the_term_and_track_uses_the_learned_weights(cfg_batc
   cfg_off = cfg.copy_and_resolve_references()
   cfg_off.track.learned_weights = False
   assert track_lib.use_learned_weights(cfg_off, variables)[0].track.alpha == 1.0
+
+
+def test_clip_batches_train_through_the_soft_tracker(small_cfg_factory):
+  """cfg.loss.clip_frames = 3: the pipeline makes clips of consecutive frames with one
+  augmentation each, and the train step's association term is the clip loss, whose gradients
+  reach the learned weights and the displacement head."""
+  cfg = small_cfg_factory()
+  cfg.batch_size = 2
+  cfg.loss.association = 1.0
+  cfg.loss.clip_frames = 3
+  it = pipeline.make_train_iterator(cfg, cfg.cache_dir, split='all', shard_index=0,
+                                    shard_count=1, seed=0)
+  batch = jax.tree.map(jnp.asarray, next(iter(it)))
+  assert batch.aug_scale.shape == (2, 3) and batch.frame.image.shape[:2] == (2, 3)
+  dt = np.diff(np.asarray(batch.frame.timestamp), axis=1)
+  assert ((dt > 0.3) & (dt < 0.7)).all()                          # consecutive key frames
+  np.testing.assert_allclose(np.asarray(batch.pre_dt)[:, 1:], dt, atol=1e-5)
+  trans = np.asarray(batch.frame.trans_input)
+  np.testing.assert_array_equal(trans, np.repeat(trans[:, :1], 3, axis=1))   # one affine
+  # Frame t's previous boxes are frame t - 1's boxes.
+  np.testing.assert_array_equal(np.asarray(batch.pre_boxes.track_id)[:, 1:],
+                                np.asarray(batch.boxes.track_id)[:, :-1])
+  task = cftrack_task.make_task(cfg)
+  params, stats = task.init(jax.random.PRNGKey(0), None)
+  grad_fn = jax.jit(jax.grad(lambda p: task.loss_fn(p, stats, batch, jax.random.PRNGKey(1))[0]))
+  terms, _ = jax.jit(lambda p: task.loss_fn(p, stats, batch, jax.random.PRNGKey(1))[1])(params)
+  assert np.isfinite(float(terms['association'])) and float(terms['association']) > 0
+  grads = grad_fn(params)
+  g = np.asarray(grads[association_loss.PARAMS_KEY]['log_weights'])
+  assert np.isfinite(g).all() and np.abs(g[:2]).max() > 0
+  head = [np.abs(np.asarray(x)).max() for path, x in
+          jax.tree_util.tree_leaves_with_path(grads) if 'tracking' in jax.tree_util.keystr(path)]
+  assert head and max(head) > 0

@@ -5,6 +5,11 @@ One training step is, inside one jit:
     -> targets.make_train_inputs: pre_hm (with CenterTrack's disturbance) and the Targets
     -> CFTrackNet.apply (GT-driven frustum fusion, BatchNorm in training mode)
     -> losses.total_loss (+ the association loss, cfg.loss.association > 0) -> gradients -> optax.
+
+With cfg.loss.clip_frames = T >= 2 a batch holds B clips of T consecutive frames (pipeline
+clips, leaves [B,T,...]): the network and its losses run on the B*T frames, and the association
+term is the clip loss through the soft tracker over each clip (association_loss.clip_loss)
+instead of the frame-pair loss.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import jax.numpy as jnp
 
 from cftrack_jax import association_loss
 from cftrack_jax import losses
+from cftrack_jax import tracking
 from cftrack_jax.data import cache
 from cftrack_jax.data import pipeline
 from cftrack_jax.data import targets as targets_lib
@@ -28,10 +34,14 @@ def _assoc_weight(config) -> float:
 
 
 def forward(config, variables, batch, rng, train: bool):
-  """(total loss, terms, new batch_stats) of a batch. batch: types.Batch with leading B."""
+  """(total loss, terms, new batch_stats) of a batch. batch: types.Batch with leading B (or
+  [B,T] clips, module docstring)."""
   params = dict(variables['params'])
   learned = params.pop(association_loss.PARAMS_KEY, None)
   variables = {**variables, 'params': params}
+  clips = batch
+  if batch.aug_scale.ndim == 2:                                  # [B,T] clips -> B*T frames
+    batch = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
   pre_hm, targets = targets_lib.make_train_inputs(batch, rng, config)
   f = batch.frame
   net = network.CFTrackNet(config)
@@ -50,8 +60,14 @@ def forward(config, variables, batch, rng, train: bool):
       raise ValueError(f'config.loss.association={_assoc_weight(config)} needs the heads '
                        f'{sorted(missing)}, which this model does not output')
     d = config.data
-    terms['association'] = association_loss.association_loss(
-        learned['log_weights'], outputs, targets, batch, (d.input_h, d.input_w), d.down_ratio)
+    if clips is not batch:
+      terms['association'] = association_loss.clip_loss(
+          learned['log_weights'], outputs, targets, clips, (d.input_h, d.input_w),
+          d.down_ratio, tracking.TrackConfig.from_config(config.track))
+    else:
+      terms['association'] = association_loss.association_loss(
+          learned['log_weights'], outputs, targets, batch, (d.input_h, d.input_w),
+          d.down_ratio)
     total = total + _assoc_weight(config) * terms['association']
   return total, terms, new_stats
 

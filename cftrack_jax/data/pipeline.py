@@ -208,6 +208,38 @@ class _MakeExample(grain.transforms.RandomMap):
                          self._aug)
 
 
+class _MakeClip(_MakeExample):
+  """(sequence, first frame) -> `clip_frames` consecutive examples stacked [T,...]: frame t's
+  previous frame is frame t - 1 (the first frame's, the frame before the clip, or itself at
+  the start of a sequence). One augmentation for the whole clip (every frame's generator is
+  seeded alike), so that positions stay comparable from frame to frame, as the tracker sees
+  them (cftrack_jax/soft_tracking.py)."""
+
+  def __init__(self, seqs: list[dict], geo: Geometry, aug, clip_frames: int, train: bool = True):
+    super().__init__(seqs, geo, aug, max_frame_dist=1, train=train)
+    self._len = clip_frames
+
+  def random_map(self, element: np.ndarray, rng: np.random.Generator) -> dict:
+    seq, f0 = int(element[0]), int(element[1])
+    files = self._files[seq]
+    seed = int(rng.integers(2 ** 62))
+    records = [convert.load_record(files[f]) for f in range(max(f0 - 1, 0), f0 + self._len)]
+    if f0 == 0:
+      records = records[:1] + records
+    examples = [build_example(
+        cur, pre, self._t0[seq], self._geo,
+        np.random.default_rng(seed) if self._train else None, self._aug)
+                for pre, cur in zip(records[:-1], records[1:])]
+    return _stack_trees(examples)
+
+
+def _stack_trees(trees: list[dict]) -> dict:
+  """Nested dicts of NumPy arrays -> one nested dict with a new leading axis."""
+  if isinstance(trees[0], dict):
+    return {k: _stack_trees([t[k] for t in trees]) for k in trees[0]}
+  return np.stack(trees)
+
+
 class TrainIterator:
   """Yields types.Batch (NumPy, leading dim = per-host batch); get_state / set_state resume."""
 
@@ -232,7 +264,8 @@ class TrainIterator:
 def make_train_iterator(cfg, cache_dir, split: str | None = None, seed: int | None = None,
                         shard_index: int | None = None, shard_count: int | None = None,
                         batch_size: int | None = None, train: bool = True,
-                        num_epochs: int | None = None) -> TrainIterator:
+                        num_epochs: int | None = None,
+                        clip_frames: int | None = None) -> TrainIterator:
   """The shuffled, sharded, augmented training stream of a converted cache.
 
   Args:
@@ -242,6 +275,9 @@ def make_train_iterator(cfg, cache_dir, split: str | None = None, seed: int | No
     batch_size: per-host batch, default cfg.batch_size // shard_count.
     train: False = no augmentation and df = -1 (a deterministic validation stream).
     num_epochs: None = repeat forever.
+    clip_frames: default cfg.loss.clip_frames (0 if absent); >= 2: each example is a clip of
+      that many consecutive frames of one (scene, camera) (`_MakeClip`), Batch leaves
+      [batch_size, T, ...].
   Returns: TrainIterator of types.Batch with leading dim batch_size.
   """
   import jax  # pylint: disable=g-import-not-at-top
@@ -255,8 +291,12 @@ def make_train_iterator(cfg, cache_dir, split: str | None = None, seed: int | No
       raise ValueError(f'batch_size {cfg.batch_size} is not divisible by {shard_count} hosts')
     batch_size = cfg.batch_size // shard_count
   seqs = cached_sequences(cache_dir, split, d.cameras, d)
-  entries = np.array([(i, f) for i, s in enumerate(seqs) for f in range(len(s['frames']))],
-                     np.int64).reshape(-1, 2)
+  if clip_frames is None:
+    clip_frames = int(cfg.loss.get('clip_frames', 0)) if 'loss' in cfg else 0
+  clips = clip_frames >= 2
+  tail = clip_frames - 1 if clips else 0       # a clip starts where all its frames exist
+  entries = np.array([(i, f) for i, s in enumerate(seqs)
+                      for f in range(len(s['frames']) - tail)], np.int64).reshape(-1, 2)
   if len(entries) < batch_size * shard_count:
     raise DataError(str(cache_dir), f'split {split!r}',
                     f'{len(entries)} samples, fewer than one batch ({batch_size} x {shard_count})')
@@ -265,7 +305,9 @@ def make_train_iterator(cfg, cache_dir, split: str | None = None, seed: int | No
                                         num_epochs=num_epochs, seed=seed)
   loader = grain.DataLoader(
       data_source=_FrameSource(entries, [s['dir'] for s in seqs]), sampler=sampler,
-      operations=[_MakeExample(seqs, Geometry.from_config(d), d.aug, d.max_frame_dist, train),
+      operations=[_MakeClip(seqs, Geometry.from_config(d), d.aug, clip_frames, train) if clips
+                  else _MakeExample(seqs, Geometry.from_config(d), d.aug, d.max_frame_dist,
+                                    train),
                   grain.transforms.Batch(batch_size, drop_remainder=True)],
       worker_count=d.num_workers, shard_options=shard,
       # The source only hands out (sequence, frame) pairs: no read threads or prefetch needed.

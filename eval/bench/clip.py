@@ -13,6 +13,11 @@ slots, M = 128 track slots; the association study's noise):
   where the backend does not report it), which grows with T: the scan keeps every frame's
   residuals for the backward pass.
 Times are medians over `repeats` runs after a warm-up (compilation excluded).
+
+With `train_lengths`, the whole train step of configs/synthetic_small.py with the network
+(eval/bench/train.py's figures, `train_clip{T}_*`): `train_batch_clips` clips of T frames with
+the clip loss (cfg.loss.clip_frames = T), against `train_pair{T}_*`, the frame-pair loss on
+batches of as many frames (clips * T), so that the two see the same number of images per step.
 """
 
 from __future__ import annotations
@@ -23,8 +28,10 @@ import jax.numpy as jnp
 from cftrack_jax import gt_detections
 from cftrack_jax import soft_tracking
 from cftrack_jax import tracking
+from configs import synthetic_small
 from eval.bench import suite
 from eval.bench import track as bench_track
+from eval.bench import train as bench_train
 
 NOISE = dict(center_px=8.0, depth_m=1.5, velocity_mps=0.5, drop=0.1, fp=1.0, seed=0)
 
@@ -47,7 +54,26 @@ def _clips(lengths, clips: int):
   return out, noise
 
 
-def bench_clip(lengths=(2, 4, 8), clips: int = 8, repeats: int = 5) -> dict:
+def bench_clip_train(lengths=(2, 4, 8), clips: int = 2, steps: int = 3) -> dict:
+  """The network train step on clips against frame pairs (module docstring)."""
+  out = {'train_batch_clips': clips}
+  for t in lengths:
+    for name, clip_frames, batch in ((f'train_clip{t}', t, clips), (f'train_pair{t}', 0,
+                                                                      clips * t)):
+      cfg = bench_train.prepare(synthetic_small.get_config(), 4, max(lengths) + 4)
+      cfg.loss.association = 1.0
+      cfg.loss.clip_frames = clip_frames
+      cfg.batch_size = batch
+      figures = bench_train.bench_config(cfg, name, steps)
+      out.update({k: v for k, v in figures.items()
+                  if k.endswith(('_step_ms', '_temp_mib', '_compile_s', '_loss_finite'))})
+    out[f'train_clip{t}_vs_pair_speedup'] = (out[f'train_pair{t}_step_ms']
+                                             / out[f'train_clip{t}_step_ms'])
+  return out
+
+
+def bench_clip(lengths=(2, 4, 8), clips: int = 8, repeats: int = 5,
+               train_lengths=(2, 4, 8)) -> dict:
   """The figures of the module docstring."""
   cfg = tracking.TrackConfig.from_config({}, num_slots=128)
   theta = jnp.log(jnp.asarray([3e-3, 0.1, 1.0, 20.0], jnp.float32))
@@ -71,6 +97,8 @@ def bench_clip(lengths=(2, 4, 8), clips: int = 8, repeats: int = 5) -> dict:
     mem = grad.memory_analysis()
     figures[f'clip_T{t}_temp_mb'] = (float(mem.temp_size_in_bytes) / 2**20
                                      if mem is not None else -1.0)
+  if train_lengths:
+    figures.update(bench_clip_train(train_lengths))
   return figures
 
 

@@ -46,7 +46,8 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
               {'frames': 16, 'scene_frames': 10, 'repeats': 4, 'quick': True}),
     'train': ('eval.bench.train', 'bench_train', {'quick': False}, {'quick': True}),
     'eval': ('eval.bench.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
-    'clip': ('eval.bench.clip', 'bench_clip', {}, {'lengths': (2, 4), 'clips': 2, 'repeats': 1}),
+    'clip': ('eval.bench.clip', 'bench_clip', {},
+             {'lengths': (2, 4), 'clips': 2, 'repeats': 1, 'train_lengths': ()}),
     'forward_vs_torch': ('eval.bench.torch_forward', 'bench_forward_vs_torch', {},
                          {'input_wh': (256, 128), 'reps': 1, 'torch_reps': 1}),
 }

@@ -15,6 +15,8 @@ to race here; the figures are absolute:
   num_workers=0;
 * <cfg>_pipeline_host_ms_per_batch: next(iterator) alone (decoding, augmentation, targets'
   host part), per batch;
+* <cfg>_temp_mib: XLA's temporary memory of the compiled step (memory_analysis; -1 where the
+  backend does not report it);
 * peak_host_rss_mib (resource.getrusage maxrss of this process, so everything above included)
   and, where the device reports it, <cfg>_device_peak_mib (memory_stats()['peak_bytes_in_use']).
 
@@ -46,7 +48,7 @@ def _device_peak_mib() -> float | None:
   return stats['peak_bytes_in_use'] / 2**20
 
 
-def _prepare(cfg, scenes: int, samples_per_scene: int):
+def prepare(cfg, scenes: int, samples_per_scene: int):
   """cfg pointed at a synthetic dataset under runs/bench/, with its own cache directory."""
   root = suite.synthetic_root(scenes, samples_per_scene)
   cfg.dataroot = str(root)
@@ -79,6 +81,7 @@ def bench_config(cfg, name: str, steps: int) -> dict:
   step = progs.train_step.lower(state, batches[0]).compile()
   compile_s = time.perf_counter() - t
 
+  mem = step.memory_analysis()
   state, metrics = step(state, batches[0])  # first run: allocations, thread pools
   jax.block_until_ready(metrics)
   times = []
@@ -109,6 +112,7 @@ def bench_config(cfg, name: str, steps: int) -> dict:
       f'{name}_steps_timed': steps,
       f'{name}_loss_finite': finite,
       f'{name}_loss': float(metrics['loss']),
+      f'{name}_temp_mib': float(mem.temp_size_in_bytes) / 2**20 if mem is not None else -1.0,
   }
   peak = _device_peak_mib()
   if peak is not None:
@@ -119,9 +123,9 @@ def bench_config(cfg, name: str, steps: int) -> dict:
 def bench_train(quick: bool = False) -> dict:
   """The train-step figures of configs/synthetic_small.py (and the paper config on a GPU)."""
   steps = 3 if quick else 10
-  out = bench_config(_prepare(synthetic_small.get_config(), 4, 6), 'small', steps)
+  out = bench_config(prepare(synthetic_small.get_config(), 4, 6), 'small', steps)
   if jax.default_backend() == 'gpu':
-    cfg = _prepare(paper_nuscenes.get_config(), 5, 10)  # 40 train samples >= batch 24
+    cfg = prepare(paper_nuscenes.get_config(), 5, 10)  # 40 train samples >= batch 24
     out.update(bench_config(cfg, 'paper', steps))
     out['paper_device'] = jax.devices()[0].device_kind
   else:
