@@ -202,7 +202,7 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
                                      radius=cfg.radius, dt=dt)
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, dets, det_inst, cfg, lp)
-  old = tracking._propagate(state, frame.calib, dt) if cfg.propagate else state  # pylint: disable=protected-access
+  old = tracking.coast(state, frame.calib, dt) if cfg.propagate else state
   from_det = jax.tree.map(lambda x: x[slots.src], dets)
   soft = lambda name: _blend(lp, slots, getattr(dets, name), getattr(old, name),
                              sw.straight_through)

@@ -168,7 +168,7 @@ def render_pre_hm(state: types.TrackState, trans_input, input_hw,
 
 
 # ----------------------------------------------------------------------------- update
-def _propagate(state: types.TrackState, calib, dt) -> types.TrackState:
+def coast(state: types.TrackState, calib, dt) -> types.TrackState:
   """Moves every slot by its velocity over dt (camera assumed static; see module docstring)."""
   loc = state.location + state.velocity * dt
   ok = loc[:, 2] > 0.5
@@ -257,7 +257,7 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
                                    max_cost=cfg.max_cost)
   slots = lifecycle(state, dets, r2c, c2r, cfg)
   from_det = jax.tree.map(lambda x: x[slots.src], dets)
-  old = _propagate(state, frame.calib, dt) if cfg.propagate else state
+  old = coast(state, frame.calib, dt) if cfg.propagate else state
   pick = lambda d, o: take_where(slots.take, d, o)
 
   new = state.replace(
@@ -357,5 +357,5 @@ def camera_id_base(camera_index) -> np.ndarray:
 
 
 __all__ = ['ID_BLOCK', 'TrackConfig', 'FrameOutput', 'Scene', 'init_state', 'render_pre_hm',
-           'update', 'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
+           'coast', 'lifecycle', 'take_where', 'reported', 'frame_output', 'update', 'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
            'track_scene_jit', 'track_scenes_jit', 'step_jit']
