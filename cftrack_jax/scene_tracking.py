@@ -221,7 +221,8 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   now = frames.timestamp[0]
   wd, _ = merged(wd, to_global, cfg, merge_rule)
   d = wd.dets
-  predicted = coast(tracks.location, tracks.velocity, elapsed(tracks, now))  # coasting goes too
+  # also where a coasting track goes
+  predicted = coast(tracks.location, tracks.velocity, tracking.elapsed(tracks, now))
   costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
@@ -229,9 +230,8 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   pick = lambda det_value, old: tracking.take_where(slots.take, det_value[slots.src], old)
   new = after(tracks, slots, wd, frames, to_global, location=pick(wd.location, predicted),
               velocity=pick(wd.velocity, tracks.velocity))
-  new, out = jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), world_output(
-      new, valid_sample, cfg)
-  return new, out
+  out = world_output(new, valid_sample, cfg)
+  return jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), out
 
 
 def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frames: types.Frame,
@@ -248,11 +248,6 @@ def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frame
       yaw=pick(wd.yaw, tracks.yaw), next_id=slots.next_id,
       time=jnp.asarray(frames.timestamp[0], jnp.float32), pre_image=frames.image,
       pre_cam_to_global=to_global)
-
-
-def elapsed(tracks: WorldTracks, now) -> jax.Array:
-  """[] seconds from the tracks' last update to `now` (0 before the first)."""
-  return jnp.where(tracks.time < 0, 0.0, jnp.maximum(now - tracks.time, 0.0))
 
 
 def merged(wd: WorldDetections, to_global, cfg: tracking.TrackConfig, merge_rule: str,

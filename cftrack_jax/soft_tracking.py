@@ -52,7 +52,7 @@ boxes, and every earlier mistake, which the pair loss cannot.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -141,17 +141,29 @@ def clip_terms(lp, allowed, det_valid, det_inst, tracks_id, tracks_age, tracks_i
                    col_ll=jnp.sum(jnp.where(unclaimed, lp[k, :m], 0.0)), cols=jnp.sum(unclaimed))
 
 
-def _blend(lp, slots: tracking.Slots, det_value, old_value, straight_through: bool):
+class _Plan(NamedTuple):
+  """The plan's parts the values read: p [K,M] = P[i,j] of the real pairs, mass [M] = m_j (each
+  slot's matched mass, clipped to [0, 1]), born [K] = P[i, dustbin]."""
+  p: jax.Array
+  mass: jax.Array
+  born: jax.Array
+
+
+def _plan(lp) -> _Plan:
+  """_Plan of the log plan lp [K+1, M+1]."""
+  k, m = lp.shape[0] - 1, lp.shape[1] - 1
+  p = jnp.exp(lp[:k, :m])
+  return _Plan(p=p, mass=jnp.clip(jnp.sum(p, 0), 0.0, 1.0), born=jnp.exp(lp[:k, m]))
+
+
+def _blend(plan: _Plan, slots: tracking.Slots, det_value, old_value, straight_through: bool):
   """Each slot's soft value: the plan's expectation where it stays, detection src's where it
   opens, old_value elsewhere (straight_through: SoftWeights'). det_value [K,...], old_value
   [M,...]."""
   stays, opened, src = slots.matched | slots.coast, slots.opened, slots.src
-  k, m = lp.shape[0] - 1, lp.shape[1] - 1
-  p = jnp.exp(lp[:k, :m])
-  mass = jnp.clip(jnp.sum(p, 0), 0.0, 1.0)
-  flat = det_value.reshape(k, -1)
-  avg = ((p.T @ flat).reshape(old_value.shape)
-         + (1.0 - mass).reshape((m,) + (1,) * (old_value.ndim - 1)) * old_value)
+  k, m = plan.p.shape
+  avg = ((plan.p.T @ det_value.reshape(k, -1)).reshape(old_value.shape)
+         + (1.0 - plan.mass).reshape((m,) + (1,) * (old_value.ndim - 1)) * old_value)
   soft = tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
   if not straight_through:
     return soft
@@ -159,13 +171,11 @@ def _blend(lp, slots: tracking.Slots, det_value, old_value, straight_through: bo
   return hard + (soft - jax.lax.stop_gradient(soft))
 
 
-def _existence(lp, exist, slots: tracking.Slots):
+def _existence(plan: _Plan, exist, slots: tracking.Slots):
   """[M] the existence after the frame (module docstring)."""
-  k, m = lp.shape[0] - 1, lp.shape[1] - 1
-  mass = jnp.clip(jnp.sum(jnp.exp(lp[:k, :m]), 0), 0.0, 1.0)
   stays = slots.matched | slots.coast
-  born = jnp.exp(lp[slots.src, m])
-  return jnp.where(slots.opened, born, jnp.where(stays, mass + (1.0 - mass) * exist, 0.0))
+  return jnp.where(slots.opened, plan.born[slots.src],
+                   jnp.where(stays, plan.mass + (1.0 - plan.mass) * exist, 0.0))
 
 
 def _bookkeeping(st: SoftState, costs, dets, det_inst, cfg, lp):
@@ -196,7 +206,7 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
   cfg = sw.hard(cfg)
   state = st.tracks
   dets = _zero_padding(dets, jnp.broadcast_to(frame.valid, dets.valid.shape))
-  dt = jnp.where(state.time < 0, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
+  dt = tracking.elapsed(state, frame.timestamp)
   dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
   costs = association.pairwise_costs(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
                                      radius=cfg.radius, dt=dt)
@@ -204,7 +214,8 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
   slots, inst, terms = _bookkeeping(st, costs, dets, det_inst, cfg, lp)
   old = tracking.coast(state, frame.calib, dt) if cfg.propagate else state
   from_det = jax.tree.map(lambda x: x[slots.src], dets)
-  soft = lambda name: _blend(lp, slots, getattr(dets, name), getattr(old, name),
+  plan = _plan(lp)
+  soft = lambda name: _blend(plan, slots, getattr(dets, name), getattr(old, name),
                              sw.straight_through)
   pick = lambda name: tracking.take_where(slots.take, getattr(from_det, name), getattr(old, name))
   new = state.replace(
@@ -212,7 +223,7 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
       **{n: soft(n) for n in ('center', 'bbox', 'depth', 'velocity', 'location')},
       **{n: pick(n) for n in ('cls', 'score', 'dim', 'rot_y', 'attribute')},
       pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
-  new = SoftState(tracks=new, exist=_existence(lp, st.exist, slots), inst=inst)
+  new = SoftState(tracks=new, exist=_existence(plan, st.exist, slots), inst=inst)
   new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, st)
   terms = jax.tree.map(lambda x: jnp.where(frame.valid, x, jnp.zeros_like(x)), terms)
   return new, (tracking.frame_output(new.tracks, frame.valid, cfg), terms)
@@ -278,17 +289,18 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   det_inst = det_inst.reshape(-1)[order]
   d = wd.dets
   predicted = scene_tracking.coast(tracks.location, tracks.velocity,
-                                   scene_tracking.elapsed(tracks, now))
+                                   tracking.elapsed(tracks, now))
   costs = scene_tracking.scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, d, det_inst, cfg, lp)
-  soft = lambda det_value, old: _blend(lp, slots, det_value, old, sw.straight_through)
+  plan = _plan(lp)
+  soft = lambda det_value, old: _blend(plan, slots, det_value, old, sw.straight_through)
   new = scene_tracking.after(tracks, slots, wd, frames, to_global,
                              location=soft(wd.location, predicted),
                              velocity=soft(wd.velocity, tracks.velocity))
   valid = frames.valid[0]
   out = scene_tracking.world_output(new, valid, cfg)
-  new = SoftState(tracks=new, exist=_existence(lp, st.exist, slots), inst=inst)
+  new = SoftState(tracks=new, exist=_existence(plan, st.exist, slots), inst=inst)
   new = jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, st)
   terms = jax.tree.map(lambda x: jnp.where(valid, x, jnp.zeros_like(x)), terms)
   return new, (out, terms)

@@ -235,6 +235,12 @@ def lifecycle(state, dets, r2c, c2r, cfg: TrackConfig) -> Slots:
       next_id=(state.next_id + jnp.sum(opened)).astype(jnp.int32))
 
 
+def elapsed(tracks, now) -> jax.Array:
+  """[] seconds from the tracks' last update to `now` (0 before the first). tracks: any state
+  with `time` (-1: never updated)."""
+  return jnp.where(tracks.time < 0, 0.0, jnp.maximum(now - tracks.time, 0.0))
+
+
 def take_where(take, new, old):
   """new where take [M] (broadcast over trailing axes), else old."""
   return jnp.where(take.reshape(take.shape + (1,) * (new.ndim - 1)), new, old)
@@ -249,8 +255,7 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
       frame (calib, image, timestamp, valid are read). cfg: TrackConfig.
   Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
   """
-  first = state.time < 0
-  dt = jnp.where(first, 0.0, jnp.maximum(frame.timestamp - state.time, 0.0))
+  dt = elapsed(state, frame.timestamp)
   dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
   r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
                                    radius=cfg.radius, matcher=cfg.matcher, dt=dt,
@@ -269,8 +274,8 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
       rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
       age=slots.age, active=slots.active, next_id=slots.next_id,
       pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
-  return jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state), frame_output(
-      new, frame.valid, cfg)
+  out = frame_output(new, frame.valid, cfg)
+  return jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state), out
 
 
 def reported(tracks, cfg: TrackConfig) -> jax.Array:
@@ -357,5 +362,6 @@ def camera_id_base(camera_index) -> np.ndarray:
 
 
 __all__ = ['ID_BLOCK', 'TrackConfig', 'FrameOutput', 'Scene', 'init_state', 'render_pre_hm',
-           'coast', 'lifecycle', 'take_where', 'reported', 'frame_output', 'update', 'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
+           'coast', 'lifecycle', 'elapsed', 'take_where', 'reported', 'frame_output', 'update',
+           'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
            'track_scene_jit', 'track_scenes_jit', 'step_jit']

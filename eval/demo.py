@@ -43,6 +43,12 @@ TOTAL_STEPS = 900
 WORLD = 'default'
 
 
+def preset_suffix(preset: str) -> str:
+  """The folder suffix of a synthetic world preset's data and cache: '' for the default world
+  (WORKDIR/data, WORKDIR/cache), '_demo' for the demo preset's (WORKDIR/data_demo, ...)."""
+  return '' if preset == 'default' else f'_{preset}'
+
+
 def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None = None,
          version: str = 'v1.0-mini', total_steps: int = TOTAL_STEPS, synth_kw: dict | None = None,
          overrides: tuple[str, ...] = (), world: str = WORLD) -> dict:
@@ -53,7 +59,7 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   """
   t_start = time.perf_counter()
   work = pathlib.Path(workdir)
-  suffix = '' if dataroot or world == 'default' else f'_{world}'
+  suffix = '' if dataroot else preset_suffix(world)
   data = pathlib.Path(dataroot) if dataroot else work / f'data{suffix}'
   if not dataroot and not (data / 'v1.0-mini' / 'scene.json').exists():
     kw = dict(scenes=SYNTH_SCENES, samples_per_scene=SYNTH_SAMPLES, cameras=('CAM_FRONT',),

@@ -105,4 +105,4 @@ def test_demo_world_flag():
   assert parser.parse_args(['demo', '--world', 'demo']).world == 'demo'
   args = parser.parse_args(['study', 'demo-curve', '--name', 'x', '--preset', 'demo'])
   assert args.preset == 'demo' and args.dataroot is None
-  assert demo_curve._suffix('default') == '' and demo_curve._suffix('demo') == '_demo'
+  assert demo.preset_suffix('default') == '' and demo.preset_suffix('demo') == '_demo'

@@ -36,15 +36,10 @@ from train import trainer
 VERSION = 'v1.0-mini'
 
 
-def _suffix(preset: str) -> str:
-  """'' for the default world (WORKDIR/world, WORKDIR/cache), '_demo' for the demo preset's."""
-  return '' if preset == 'default' else f'_{preset}'
-
-
 def _world(workdir: pathlib.Path, preset: str = 'default') -> pathlib.Path:
   """The demo's synthetic world of `preset`, written once into WORKDIR/world[_PRESET]."""
   from eval import demo  # pylint: disable=g-import-not-at-top
-  data = workdir / f'world{_suffix(preset)}'
+  data = workdir / f'world{demo.preset_suffix(preset)}'
   if not (data / VERSION / 'scene.json').exists():
     synth.write_dataset(data, scenes=demo.SYNTH_SCENES, samples_per_scene=demo.SYNTH_SAMPLES,
                         cameras=('CAM_FRONT',), seed=0, preset=preset)
@@ -105,7 +100,8 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
   run = workdir / name
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(data), VERSION
-  cfg.cache_dir = str(workdir / f'cache{_suffix(preset)}')
+  from eval import demo  # pylint: disable=g-import-not-at-top
+  cfg.cache_dir = str(workdir / f'cache{demo.preset_suffix(preset)}')
   cfg.total_steps = steps
   cfg.train.max_minutes = 0.0
   cfg.train.checkpoint_every = every
