@@ -93,12 +93,15 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
   noise = gt_detections.Noise.parse(NOISE)
   texts = []
   for spb in (3, 4):
-    results, _ = track_lib.track_split(cfg, seqs, gt_detections.detect, noise, spb,
-                                       with_gt=True)
+    results, timing = track_lib.track_split(cfg, seqs, gt_detections.detect, noise, spb,
+                                            with_gt=True)
     assert len(results) == (2 if spb == 3 else 1)
     if spb == 3:
       _, out, dets = results[1]
       assert not out.valid[1:].any() and not dets.valid[1:].any()   # the invalid copies
+      # The second batch was read while the device tracked the first (timing.json's hidden
+      # host time): some of the host time, never more than all of it.
+      assert 0 < timing['batch_host_hidden_s'] <= timing['batch_host_s']
     track_lib.write_results(results, seqs, tmp_path / str(spb))
     texts.append({k: (tmp_path / str(spb) / f'{k}_results.json').read_text()
                   for k in ('tracking', 'detection')})

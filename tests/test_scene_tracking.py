@@ -185,6 +185,38 @@ def test_object_crossing_a_gap_between_cameras_keeps_its_id(track_cfg):
   assert set(np.asarray(out.id)[reported].tolist()) == {1}
 
 
+def _pre_hm_peak(params, frame, pre_hm, pre_image, extra):
+  """file_detections.replay, its last (padding) slot's rot_y carrying pre_hm's peak."""
+  dets = file_detections.replay(params, frame, pre_hm, pre_image, extra)
+  return dets.replace(rot_y=dets.rot_y.at[-1].set(jnp.max(pre_hm)))
+
+
+def test_next_cameras_pre_hm_holds_a_track_it_never_detected(track_cfg):
+  """The hand-off starts at the network's input: camera 1 misses an object in the overlap at
+  sample s, which camera 0 sees; at s + 1 camera 1's previous-detection heatmap holds it."""
+  t = 8
+  bearing = np.deg2rad(np.linspace(0, -60, t))
+  loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)[:, None]
+  scene = _two_cameras(loc.astype(np.float32), t)
+  seen = np.asarray(scene.extra.valid.any(-1))                          # [C,T]
+  s = int(np.argmax(seen[0] & seen[1]))                                 # first in the overlap
+  assert seen[0, s] and seen[1, s] and not seen[1, :s].any()
+  valid = np.asarray(scene.extra.valid).copy()
+  valid[1, s] = False                                                   # camera 1 misses it
+  scene = scene.replace(extra=scene.extra.replace(valid=valid))
+  track = functools.partial(scene_tracking.track_scene, _pre_hm_peak, merge_rule='ray',
+                            return_detections=True)
+  _, (out, dets) = jax.jit(track)(None, scene, track_cfg)
+  peak = np.asarray(dets.rot_y)[:, :, -1]                               # [T,C]
+  assert peak[s + 1, 1] == pytest.approx(1.0) and peak[:s + 1, 1].max() == 0.0
+  assert set(np.asarray(out.id)[np.asarray(out.valid)].tolist()) == {1}
+  # Camera mode: camera 1's own tracker never had the object, so its heatmap is empty then.
+  cam1 = jax.tree.map(lambda x: x[1], scene)
+  _, (_, cam_dets) = tracking.track_scene_jit(_pre_hm_peak, None, cam1, track_cfg,
+                                              return_detections=True)
+  assert np.asarray(cam_dets.rot_y)[s + 1, -1] == 0.0
+
+
 def test_coasting_moves_in_the_ground_plane_only():
   location = jnp.asarray([[1.0, 2.0, 0.5], [3.0, 4.0, 1.0]])
   velocity = jnp.asarray([[0.5, -1.0, -0.6], [0.0, 0.0, 0.3]])
