@@ -237,6 +237,9 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--steps', type=int, default=ca.steps, help='Adam steps per fit')
   q.add_argument('--straight-through', action='store_true',
                  help="fit with the hard tracker's values carried forward (SoftWeights)")
+  q.add_argument('--state-weight', type=float, default=ca.state_weight,
+                 help="scene mode: the weight of the state terms (the slots' ground-plane error "
+                 'against the true centres, m) in the clip loss; 0: the assignment terms only')
   q.add_argument('--train-seeds', type=_numbers(int), default=_join(ca.train_seeds),
                  help='noise seeds of the fitted data')
   q.add_argument('--seeds', type=_numbers(int), default=_join(ca.seeds),

@@ -127,11 +127,14 @@ def detect(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput) 
 
 
 def detect_labelled(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: GTInput
-                    ) -> tuple[types.Detections, jax.Array]:
-  """`detect` and the true identity of each detection: (Detections [K], track_id [K] i32).
+                    ) -> tuple[types.Detections, jax.Array, jax.Array]:
+  """`detect`, the true identity and the true centre of each detection: (Detections [K],
+  track_id [K] i32, true_location [K,3] camera frame).
 
-  track_id is the box's `Boxes.track_id` (the scene's instance index) for a true box, -1 for a
-  false one: the labels of the clip loss (cftrack_jax/soft_tracking.py).
+  track_id is the box's `Boxes.track_id` (the scene's instance index) for a true box, missed
+  ones included (valid False), and -1 for a false box or padding; true_location is the box's
+  noise-free centre (0 where track_id is -1). The labels of the clip loss
+  (cftrack_jax/soft_tracking.py).
   """
   del pre_hm, pre_image
   b = extra.boxes
@@ -184,9 +187,11 @@ def detect_labelled(noise: Noise, frame: types.Frame, pre_hm, pre_image, extra: 
       attribute=jnp.where(has, b.attribute[donor], -1).astype(jnp.int32),
       location=geometry.unproject_2d_to_3d(fp_center, fp_depth, frame.calib), valid=fires)
   dets = jax.tree.map(lambda a, c: jnp.concatenate([a, c]).astype(a.dtype), true, false)
-  track_id = jnp.concatenate([b.track_id.astype(jnp.int32), jnp.full((f,), -1, jnp.int32)])
+  track_id = jnp.concatenate([jnp.where(b.mask, b.track_id, -1).astype(jnp.int32),
+                               jnp.full((f,), -1, jnp.int32)])
+  truth = jnp.concatenate([jnp.where(b.mask[:, None], b.location, 0.0), jnp.zeros((f, 3))])
   order = jnp.argsort(jnp.where(dets.valid, -dets.score, jnp.inf), stable=True)
-  return jax.tree.map(lambda x: x[order], dets), track_id[order]
+  return jax.tree.map(lambda x: x[order], dets), track_id[order], truth[order]
 
 
 # ----------------------------------------------------------------------------- host side

@@ -20,7 +20,9 @@ global frame (`WorldTracks`) and runs every camera of a sample in one step:
    the distance scaled to pixels at the detection's depth (f / z) so that both kinds of pair
    rank in the same units. The matchers are association.match's.
 5. The lifecycle is camera mode's (tracking.lifecycle); coasting tracks move with their world
-   velocity in the ground plane (`coast`).
+   velocity in the ground plane (`coast`). A matched track takes its detection's world location
+   and velocity, or with cfg.track.smooth_location / smooth_velocity = g > 0 keeps the share g
+   of its prediction (`smoothed`: an exponential filter of each; 0 is CenterTrack's update).
 
 Ids are unique per scene with no camera blocks (one counter). The outputs (`WorldOutput`) are
 global boxes, one per object per sample, exported as they are (eval/track.py).
@@ -121,6 +123,13 @@ def coast(location, velocity, dt) -> jax.Array:
   11 samples for two parked cars of scene-0916); what it loses is the true climb of a car on a
   slope over the few samples a track coasts."""
   return location + velocity * jnp.asarray([1.0, 1.0, 0.0], location.dtype) * dt
+
+
+def smoothed(taken, prior, matched, gain) -> jax.Array:
+  """[M,3] each slot's new value: where `matched` [M], gain * prior + (1 - gain) * taken (the
+  detection's value [M,3] blended with the track's prediction); elsewhere `taken` (a slot
+  opened, coasting or empty: its own rule). gain [] in [0, 1): 0 takes the detection's."""
+  return jnp.where(matched[:, None], gain * prior + (1.0 - gain) * taken, taken)
 
 
 def image_wh(calib) -> jax.Array:
@@ -227,9 +236,12 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
   slots = tracking.lifecycle(tracks, d, r2c, c2r, cfg)
-  pick = lambda det_value, old: tracking.take_where(slots.take, det_value[slots.src], old)
-  new = after(tracks, slots, wd, frames, to_global, location=pick(wd.location, predicted),
-              velocity=pick(wd.velocity, tracks.velocity))
+  def pick(det_value, old, gain):
+    return tracking.take_where(slots.take, smoothed(det_value[slots.src], old, slots.matched,
+                                                    gain), old)
+  new = after(tracks, slots, wd, frames, to_global,
+              location=pick(wd.location, predicted, cfg.smooth_location),
+              velocity=pick(wd.velocity, tracks.velocity, cfg.smooth_velocity))
   out = world_output(new, valid_sample, cfg)
   return jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), out
 

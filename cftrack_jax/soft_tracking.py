@@ -19,9 +19,11 @@ cross-camera merge). Each frame makes two decisions from these costs:
   temperature * log e_j. A slot that stays (matched or coasting) takes the expectation of the
   plan:
 
-      x_j' = sum_i P[i,j] x_i + (1 - m_j) x_j^coast,    m_j = sum_i P[i,j],
-      e_j' = m_j + (1 - m_j) e_j.
+      x_j' = (1 - g) sum_i P[i,j] x_i + (1 - (1 - g) m_j) x_j^coast,    m_j = sum_i P[i,j],
+      e_j' = m_j + (1 - m_j) e_j,
 
+  with g the smoothing gain of scene mode's location and velocity (cfg.track.smooth_location
+  / smooth_velocity: a matched track keeps the share g of its prediction; 0 in camera mode).
   A slot opened by detection i takes x_i, with existence P[i, dustbin] (the birth mass). The
   soft values are the ones the cost reads: camera mode's centre, box, depth, velocity and
   location; scene mode's world location and velocity. Class, score, size and heading follow the
@@ -30,8 +32,8 @@ cross-camera merge). Each frame makes two decisions from these costs:
 As the temperature goes to 0 the plan becomes the optimal gated assignment. Where that agrees
 with the greedy matcher, the soft tracker's values, ids and outputs are the hard tracker's (at
 cfg.track.max_cost = u; `tests/test_soft_tracking.py`). The scan is differentiable end to end
-with respect to alpha, beta, delta, u and the temperature (`SoftWeights`), and to every
-detection value the cost reads (the network's tracking, depth and velocity heads).
+with respect to alpha, beta, delta, u, the temperature and the smoothing gains (`SoftWeights`),
+and to every detection value the cost reads (the network's tracking, depth and velocity heads).
 
 **Identity.** A slot's identity is the ground-truth instance of the detection it last took
 (matched or opened with). This is the object it follows now, the one the devkit pairs it with,
@@ -48,6 +50,13 @@ so a switch counts once, when it happens.
 The loss is minus the mean log-probability over all of these terms of the clip. Fed by the
 hard tracker's own bookkeeping, it sees coasting tracks, aged tracks, tracks opened on false
 boxes, and every earlier mistake, which the pair loss cannot.
+
+**The state terms** (scene mode, `state_terms`, `clip_loss(..., state_weight)`): what the
+tracker reports is scored too, as DeepMOT's MOTP term scores it. Each live slot whose instance
+has a true box in the frame adds the Huber loss of its ground-plane distance to that box's
+noise-free centre. The assignment terms alone barely move the smoothing gains: a smoothed
+track is matched about as surely, but it is reported nearer its object, and that is what the
+devkit's 2 m matching of boxes to ground truth (and so its id switches) sees.
 """
 
 from __future__ import annotations
@@ -73,7 +82,9 @@ MIN_EXIST = 1e-6   # the existence floor inside log e (a slot opened with no bir
 class SoftWeights:
   """The soft tracker's differentiable parameters, []: alpha (px^-2), beta (m^-2), delta
   ((m/s)^-2), the dustbin cost u (cost units: a pair costlier than u is not worth matching;
-  the hard tracker's cfg.track.max_cost) and the temperature (cost units).
+  the hard tracker's cfg.track.max_cost), the temperature (cost units), and scene mode's
+  smoothing gains in [0, 1) (cfg.track.smooth_location / smooth_velocity; camera mode has none
+  and ignores them).
 
   straight_through (static): the slots carry the hard tracker's values forward and the plan's
   expectation's gradient backward (value = hard + soft - stop_gradient(soft)), so that every
@@ -84,12 +95,15 @@ class SoftWeights:
   delta: jax.Array
   unmatched_cost: jax.Array
   temperature: jax.Array
+  smooth_location: jax.Array = 0.0
+  smooth_velocity: jax.Array = 0.0
   straight_through: bool = struct.field(pytree_node=False, default=False)
 
   def hard(self, cfg: tracking.TrackConfig) -> tracking.TrackConfig:
     """cfg with these weights and the dustbin as its max_cost (the hard tracker they make)."""
     return cfg.replace(alpha=self.alpha, beta=self.beta, delta=self.delta,
-                       max_cost=self.unmatched_cost)
+                       max_cost=self.unmatched_cost, smooth_location=self.smooth_location,
+                       smooth_velocity=self.smooth_velocity)
 
 
 @struct.dataclass
@@ -106,11 +120,16 @@ class SoftState:
 @struct.dataclass
 class ClipTerms:
   """One frame's clip-loss terms (`clip_terms`): row_ll / col_ll: [] summed log-probabilities of
-  the detections' and the unclaimed tracks' targets; rows / cols: [] how many."""
+  the detections' and the unclaimed tracks' targets; rows / cols: [] how many. Scene mode with
+  the true centres given (`state_terms`): state_err [] the summed ground-plane error (m,
+  Huber) of the slots that follow an instance present in the frame, states [] how many (0
+  otherwise)."""
   row_ll: jax.Array
   rows: jax.Array
   col_ll: jax.Array
   cols: jax.Array
+  state_err: jax.Array = 0.0
+  states: jax.Array = 0
 
 
 def log_plan(costs: association.Costs, exist, sw: SoftWeights, num_iters: int) -> jax.Array:
@@ -141,6 +160,24 @@ def clip_terms(lp, allowed, det_valid, det_inst, tracks_id, tracks_age, tracks_i
                    col_ll=jnp.sum(jnp.where(unclaimed, lp[k, :m], 0.0)), cols=jnp.sum(unclaimed))
 
 
+def state_terms(location, live, inst, true_location, true_inst, huber_m: float = 1.0
+                ) -> tuple[jax.Array, jax.Array]:
+  """(summed error [], count []) of the slots' world locations against their instances' truth.
+
+  location: [M,3] the slots after the update; live: [M] bool; inst: [M] i32 the instance each
+  follows; true_location: [N,3] global noise-free centres of the frame's true boxes (missed ones
+  included), true_inst: [N] i32 their instances (-1: none). A live slot whose instance has a
+  true box in the frame scores the Huber loss (huber_m) of its ground-plane distance to it.
+  """
+  same = (inst[:, None] == true_inst[None, :]) & (true_inst >= 0)[None, :] & live[:, None]
+  has = same.any(1)
+  truth = true_location[jnp.argmax(same, axis=1)]
+  d2 = jnp.sum(((location - truth) * jnp.asarray([1.0, 1.0, 0.0])) ** 2, -1)
+  dist = jnp.sqrt(jnp.where(has, d2, 1.0) + 1e-12)
+  huber = jnp.where(dist < huber_m, 0.5 * dist ** 2 / huber_m, dist - 0.5 * huber_m)
+  return jnp.sum(jnp.where(has, huber, 0.0)), jnp.sum(has)
+
+
 class _Plan(NamedTuple):
   """The plan's parts the values read: p [K,M] = P[i,j] of the real pairs, mass [M] = m_j (each
   slot's matched mass, clipped to [0, 1]), born [K] = P[i, dustbin]."""
@@ -156,18 +193,24 @@ def _plan(lp) -> _Plan:
   return _Plan(p=p, mass=jnp.clip(jnp.sum(p, 0), 0.0, 1.0), born=jnp.exp(lp[:k, m]))
 
 
-def _blend(plan: _Plan, slots: tracking.Slots, det_value, old_value, straight_through: bool):
+def _blend(plan: _Plan, slots: tracking.Slots, det_value, old_value, straight_through: bool,
+           gain=0.0):
   """Each slot's soft value: the plan's expectation where it stays, detection src's where it
   opens, old_value elsewhere (straight_through: SoftWeights'). det_value [K,...], old_value
-  [M,...]."""
+  [M,...]. gain []: a matched slot keeps this share of old_value (its prediction; the hard
+  tracker's scene_tracking.smoothed), so the matched mass m_j brings (1 - gain) of the
+  detections' expectation and the rest stays old_value's."""
   stays, opened, src = slots.matched | slots.coast, slots.opened, slots.src
   k, m = plan.p.shape
-  avg = ((plan.p.T @ det_value.reshape(k, -1)).reshape(old_value.shape)
-         + (1.0 - plan.mass).reshape((m,) + (1,) * (old_value.ndim - 1)) * old_value)
+  shape = (m,) + (1,) * (old_value.ndim - 1)
+  avg = ((1.0 - gain) * (plan.p.T @ det_value.reshape(k, -1)).reshape(old_value.shape)
+         + (1.0 - (1.0 - gain) * plan.mass).reshape(shape) * old_value)
   soft = tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
   if not straight_through:
     return soft
-  hard = tracking.take_where(slots.take, det_value[src], old_value)
+  taken = det_value[src]
+  taken = jnp.where(slots.matched.reshape(shape), gain * old_value + (1.0 - gain) * taken, taken)
+  hard = tracking.take_where(slots.take, taken, old_value)
   return hard + (soft - jax.lax.stop_gradient(soft))
 
 
@@ -270,12 +313,14 @@ def _views_before(tracks, calib) -> types.TrackState:
 
 def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_inst,
                  frames: types.Frame, cfg: tracking.TrackConfig, merge_rule: str,
-                 num_iters: int, max_detections: int | None = None):
+                 num_iters: int, max_detections: int | None = None, det_truth=None):
   """One soft step of a scene (all C cameras): (SoftState, (WorldOutput, ClipTerms)).
 
   dets: Detections [C,K] of the sample's cameras, det_inst [C,K]; max_detections: keep the
-  best-scoring N of the C*K merged detections (the plan is [N+1, M+1]); None keeps all. The
-  hard counterpart is scene_tracking.step at sw.hard(cfg).
+  best-scoring N of the C*K merged detections (the plan is [N+1, M+1]); None keeps all.
+  det_truth: None, or [C,K,3] the noise-free camera-frame centres of det_inst's boxes (missed
+  ones included; gt_detections.detect_labelled's third output), for the state terms. The hard
+  counterpart is scene_tracking.step at sw.hard(cfg).
   """
   cfg = sw.hard(cfg)
   tracks = st.tracks
@@ -286,7 +331,7 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   now = frames.timestamp[0]
   wd, order = scene_tracking.merged(scene_tracking.lift(dets, to_global), to_global, cfg,
                                     merge_rule, max_detections)
-  det_inst = det_inst.reshape(-1)[order]
+  det_inst_all, det_inst = det_inst, det_inst.reshape(-1)[order]
   d = wd.dets
   predicted = scene_tracking.coast(tracks.location, tracks.velocity,
                                    tracking.elapsed(tracks, now))
@@ -294,12 +339,20 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, d, det_inst, cfg, lp)
   plan = _plan(lp)
-  soft = lambda det_value, old: _blend(plan, slots, det_value, old, sw.straight_through)
+  soft = lambda det_value, old, gain: _blend(plan, slots, det_value, old, sw.straight_through,
+                                             gain)
   new = scene_tracking.after(tracks, slots, wd, frames, to_global,
-                             location=soft(wd.location, predicted),
-                             velocity=soft(wd.velocity, tracks.velocity))
+                             location=soft(wd.location, predicted, cfg.smooth_location),
+                             velocity=soft(wd.velocity, tracks.velocity, cfg.smooth_velocity))
   valid = frames.valid[0]
   out = scene_tracking.world_output(new, valid, cfg)
+  if det_truth is not None:
+    c, k = det_truth.shape[:2]
+    zeros = jnp.zeros((c, k))
+    truth = jax.vmap(world.camera_to_world)(det_truth, zeros, det_truth, to_global)[0]
+    flat_inst = jnp.where(frames.valid[:, None], det_inst_all, -1).reshape(-1)
+    err, n = state_terms(new.location, new.id >= 0, inst, truth.reshape(-1, 3), flat_inst)
+    terms = terms.replace(state_err=err, states=n)
   new = SoftState(tracks=new, exist=_existence(plan, st.exist, slots), inst=inst)
   new = jax.tree.map(lambda a, b: jnp.where(valid, a, b), new, st)
   terms = jax.tree.map(lambda x: jnp.where(valid, x, jnp.zeros_like(x)), terms)
@@ -320,33 +373,41 @@ def init_soft(mode: str, num_slots: int, frames: types.Frame) -> SoftState:
 
 def track_clips(sw: SoftWeights, frames: types.Frame, dets: types.Detections, det_inst, reset,
                 cfg: tracking.TrackConfig, mode: str = 'camera', merge_rule: str = 'ray',
-                num_iters: int = 20, max_detections: int | None = None):
+                num_iters: int = 20, max_detections: int | None = None, det_truth=None):
   """The soft tracker over one sequence as ONE lax.scan, restarted where `reset` [T] is True.
 
   Camera mode: frames [T,...], dets [T,K], det_inst [T,K]; scene mode: frames, dets and
   det_inst with leaves [T,C,...]. A clip of L frames is a run of the scan between resets
-  (reset[t] = t % L == 0): every clip starts from an empty tracker. Returns (outputs [T,M]:
-  FrameOutput or WorldOutput, ClipTerms [T]).
+  (reset[t] = t % L == 0): every clip starts from an empty tracker. det_truth: None, or in
+  scene mode [T,C,K,3] the true centres for the state terms (scene_update). Returns (outputs
+  [T,M]: FrameOutput or WorldOutput, ClipTerms [T]).
   """
   if mode not in MODES:
     raise ValueError(f'soft tracker mode must be one of {MODES}, got {mode!r}')
+  if det_truth is not None and mode != 'scene':
+    raise ValueError('the state terms (det_truth) are scene mode\'s')
   init = init_soft(mode, cfg.num_slots, jax.tree.map(lambda x: x[0], frames))
 
   def body(st, xs):
-    frame, d, inst, r = xs
+    frame, d, inst, r, truth = xs
     st = jax.tree.map(lambda a, b: jnp.where(r, a, b), init, st)
     if mode == 'camera':
       return camera_update(sw, st, d, inst, frame, cfg, num_iters)
-    return scene_update(sw, st, d, inst, frame, cfg, merge_rule, num_iters, max_detections)
+    return scene_update(sw, st, d, inst, frame, cfg, merge_rule, num_iters, max_detections,
+                        truth)
 
-  _, (out, terms) = jax.lax.scan(body, init, (frames, dets, det_inst, reset))
+  _, (out, terms) = jax.lax.scan(body, init, (frames, dets, det_inst, reset, det_truth))
   return out, terms
 
 
-def clip_loss(terms: ClipTerms) -> jax.Array:
-  """[] minus the mean log-probability of every row and column term in `terms` (any shape)."""
+def clip_loss(terms: ClipTerms, state_weight: float = 0.0) -> jax.Array:
+  """[] minus the mean log-probability of every row and column term in `terms` (any shape),
+  plus state_weight times the mean state error (m, scene mode with det_truth)."""
   n = jnp.sum(terms.rows) + jnp.sum(terms.cols)
-  return -(jnp.sum(terms.row_ll) + jnp.sum(terms.col_ll)) / jnp.maximum(n, 1)
+  ce = -(jnp.sum(terms.row_ll) + jnp.sum(terms.col_ll)) / jnp.maximum(n, 1)
+  if not state_weight:
+    return ce
+  return ce + state_weight * jnp.sum(terms.state_err) / jnp.maximum(jnp.sum(terms.states), 1)
 
 
 def clip_resets(num_frames: int, clip_frames: int) -> jax.Array:
@@ -355,5 +416,6 @@ def clip_resets(num_frames: int, clip_frames: int) -> jax.Array:
 
 
 __all__ = ['MODES', 'SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
-           'camera_update', 'scene_update', 'init_soft', 'track_clips', 'clip_loss',
+           'state_terms', 'camera_update', 'scene_update', 'init_soft', 'track_clips',
+           'clip_loss',
            'clip_resets']

@@ -64,6 +64,8 @@ class TrackConfig:
   beta: jax.Array
   delta: jax.Array
   max_cost: jax.Array
+  smooth_location: jax.Array
+  smooth_velocity: jax.Array
   num_slots: int = struct.field(pytree_node=False)
   gate: str = struct.field(pytree_node=False)
   radius: float = struct.field(pytree_node=False)
@@ -82,8 +84,12 @@ class TrackConfig:
     not fields (cfg.track.learned_weights, read by eval/track.py) are ignored."""
     defaults = paper_nuscenes.track_config()
     cast = {'jax.Array': jnp.float32, 'int': int, 'float': float, 'str': str, 'bool': bool}
-    out = cls(**{f.name: cast[f.type](overrides.get(f.name, t.get(f.name, defaults[f.name])))
-                 for f in dataclasses.fields(cls)})
+    raw = {f.name: overrides.get(f.name, t.get(f.name, defaults[f.name]))
+           for f in dataclasses.fields(cls)}
+    for name in ('smooth_location', 'smooth_velocity'):
+      if not 0.0 <= float(raw[name]) < 1.0:
+        raise ValueError(f'cfg.track.{name} must be in [0, 1), got {float(raw[name])}')
+    out = cls(**{f.name: cast[f.type](raw[f.name]) for f in dataclasses.fields(cls)})
     if out.gate not in association.GATES:
       raise ValueError(f'cfg.track.gate must be one of {association.GATES}, got {out.gate!r}')
     if out.matcher not in association.MATCHERS:

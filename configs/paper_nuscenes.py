@@ -29,6 +29,11 @@ def track_config() -> ml_collections.ConfigDict:
   t.propagate = False                # True: move unmatched tracks with their velocity
   t.matcher = 'greedy'               # 'greedy' or 'hungarian'
   t.report_lost = False              # True: also report the coasting tracks
+  # Scene mode: a matched track keeps this share of its prediction, an exponential filter of
+  # its world location / velocity (0: the detection's, CenterTrack's; cftrack study
+  # clip-association fits them through the tracker)
+  t.smooth_location = 0.0
+  t.smooth_velocity = 0.0
   t.learned_weights = True           # a run trained with loss.association: use its alpha..delta
   # 'scene': one world-frame tracker per scene over all its cameras (scene_tracking.py);
   # 'camera': one tracker per (scene, camera) in its image (CenterTrack, CenterFusion).
@@ -116,6 +121,9 @@ def get_config() -> ml_collections.ConfigDict:
   w.clip_frames = 0                  # >= 2: train on clips of consecutive frames; the
   #                                    association term is then the clip loss through the soft
   #                                    tracker (association_loss.clip_loss)
+  w.remat = False                    # clips: the network one frame at a time under
+  #                                    jax.checkpoint (cftrack_task.forward): backward memory
+  #                                    of one frame's activations, BatchNorm over each frame's B
 
   c.decode = dc = ml_collections.ConfigDict()
   dc.K = 100

@@ -331,6 +331,10 @@ def track_mode(cfg) -> str:
   mode = str(cfg.track.get('mode', 'camera'))
   if mode not in MODES:
     raise TrackError(f'cfg.track.mode must be one of {MODES}, got {mode!r}')
+  for name in ('smooth_location', 'smooth_velocity'):
+    if mode == 'camera' and float(cfg.track.get(name, 0.0)) != 0.0:
+      raise TrackError(f'cfg.track.{name} = {cfg.track[name]} needs cfg.track.mode scene: '
+                       'camera mode keeps no ego motion to predict a track with')
   return mode
 
 

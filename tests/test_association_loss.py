@@ -4,6 +4,7 @@ gradients reach the weights and the heads, and `cftrack track` picks the learned
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -121,6 +122,7 @@ def test_clip_batches_train_through_the_soft_tracker(small_cfg_factory):
   cfg.batch_size = 2
   cfg.loss.association = 1.0
   cfg.loss.clip_frames = 3
+  cfg.loss.remat = True               # the network frame by frame (test_per_frame_...)
   it = pipeline.make_train_iterator(cfg, cfg.cache_dir, split='all', shard_index=0,
                                     shard_count=1, seed=0)
   batch = jax.tree.map(jnp.asarray, next(iter(it)))
@@ -144,3 +146,55 @@ def test_clip_batches_train_through_the_soft_tracker(small_cfg_factory):
   head = [np.abs(np.asarray(x)).max() for path, x in
           jax.tree_util.tree_leaves_with_path(grads) if 'tracking' in jax.tree_util.keystr(path)]
   assert head and max(head) > 0
+
+
+class _TinyNet(nn.Module):
+  """A conv, BatchNorm and a head: CFTrackNet's calling convention in miniature."""
+
+  @nn.compact
+  def __call__(self, image, scale, fusion_boxes=None, train=False):
+    x = nn.Conv(4, (3, 3))(image)
+    x = nn.BatchNorm(use_running_average=not train, momentum=0.9)(x)
+    return {'hm': nn.Dense(2)(jax.nn.relu(x)) * scale[:, None, None, None] + fusion_boxes}
+
+
+def test_per_frame_network_is_each_frames_own_pass():
+  """cftrack_task.per_frame (cfg.loss.remat): outputs, BatchNorm statistics and gradients are
+  those of the network applied to each frame's B images alone, reassembled clip-major."""
+  b, t = 2, 3
+  rng = np.random.default_rng(0)
+  image = jnp.asarray(rng.normal(size=(b * t, 6, 6, 3)), jnp.float32)
+  scale = jnp.asarray(rng.uniform(0.5, 2.0, size=(b * t,)), jnp.float32)
+  boxes = jnp.asarray(rng.normal(size=(b * t, 1, 1, 2)), jnp.float32)
+  net = _TinyNet()
+  variables = net.init(jax.random.PRNGKey(0), image, scale, boxes)
+
+  def reference(params):
+    outs, stats = [], []
+    for f in range(t):
+      frame = np.arange(b) * t + f                                     # clip-major
+      out, upd = net.apply({**variables, 'params': params}, image[frame], scale[frame],
+                           fusion_boxes=boxes[frame], train=True, mutable=['batch_stats'])
+      outs.append(out['hm'])
+      stats.append(upd['batch_stats'])
+    hm = jnp.stack(outs, 1).reshape((b * t,) + outs[0].shape[1:])
+    return hm, jax.tree.map(lambda *x: sum(x) / t, *stats)
+
+  def ours(params):
+    out, stats = cftrack_task.per_frame(net, {**variables, 'params': params}, (image, scale),
+                                        boxes, t)
+    return out['hm'], stats
+
+  (hm, stats), (want_hm, want_stats) = jax.jit(ours)(variables['params']), reference(
+      variables['params'])
+  np.testing.assert_allclose(np.asarray(hm), np.asarray(want_hm), rtol=1e-5, atol=1e-6)
+  jax.tree.map(lambda a, w: np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=1e-5,
+                                                       atol=1e-7), stats, want_stats)
+  loss = lambda f: lambda p: jnp.sum(jnp.sin(f(p)[0]))
+  g, want_g = jax.jit(jax.grad(loss(ours)))(variables['params']), jax.grad(loss(reference))(
+      variables['params'])
+  # (atol: the conv bias, which BatchNorm cancels, has a true gradient of 0, here ~1e-6 of
+  # rounding)
+  jax.tree.map(lambda a, w: np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=1e-4,
+                                                       atol=1e-4), g, want_g)
+  assert max(float(np.abs(np.asarray(x)).max()) for x in jax.tree.leaves(g)) > 1e-2

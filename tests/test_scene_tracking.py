@@ -319,3 +319,38 @@ def test_network_in_scene_mode(small_cfg_factory, tmp_path):
     assert not out.valid[s, seq.num_frames:].any() and out.valid[s, :seq.num_frames].any()
   content = track_lib.results_dicts(results, seqs, ('tracking',))['tracking']['results']
   assert sum(map(len, content.values())) > 0
+
+
+def test_smoothing_filters_a_parked_objects_location_and_velocity(track_cfg):
+  """cfg.track.smooth_location / smooth_velocity: a matched track keeps that share of its
+  prediction, against a NumPy exponential filter of the jittered detections; 0 reports them."""
+  t, g, gv = 8, 0.6, 0.5
+  jitter = np.where(np.arange(t) % 2 == 0, 1.0, -1.0)[:, None].astype(np.float32)
+  loc = (np.array([16.0, 2.0, 0.75], np.float32) + jitter * [0.6, 0.2, 0.0])[:, None]
+  vel = (jitter * [0.2, -0.1, 0.0]).astype(np.float32)[:, None]
+  scene = _two_cameras(loc, t, velocity_g=vel)
+  assert np.asarray(scene.extra.valid[0, :, 0]).all()                  # front camera only
+  assert not np.asarray(scene.extra.valid[1]).any()
+  x, v, want = loc[0, 0], vel[0, 0], [loc[0, 0]]
+  for f in range(1, t):
+    pred = x + v * np.array([1.0, 1.0, 0.0]) * 0.5
+    x, v = g * pred + (1 - g) * loc[f, 0], gv * v + (1 - gv) * vel[f, 0]
+    want.append(x)
+  f32 = jnp.float32
+  out = _run(scene, track_cfg.replace(smooth_location=f32(g), smooth_velocity=f32(gv)))
+  assert np.asarray(out.valid[:, 0]).all() and set(np.asarray(out.id[:, 0]).tolist()) == {1}
+  np.testing.assert_allclose(np.asarray(out.location[:, 0]), np.stack(want), atol=1e-4)
+  np.testing.assert_allclose(np.asarray(out.velocity[-1, 0]), v, atol=1e-5)
+  plain = _run(scene, track_cfg)
+  np.testing.assert_allclose(np.asarray(plain.location[:, 0]), loc[:, 0], atol=1e-4)
+
+
+def test_smoothing_is_refused_where_it_cannot_apply():
+  with pytest.raises(ValueError, match='smooth_location must be in'):
+    tracking.TrackConfig.from_config({'smooth_location': 1.0})
+  cfg = synthetic_small.get_config()
+  cfg.track.mode, cfg.track.smooth_velocity = 'camera', 0.5
+  with pytest.raises(track_lib.TrackError, match='smooth_velocity = 0.5 needs cfg.track.mode'):
+    track_lib.track_mode(cfg)
+  cfg.track.mode = 'scene'
+  assert track_lib.track_mode(cfg) == 'scene'

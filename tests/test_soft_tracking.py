@@ -38,10 +38,11 @@ STUDY_NOISE = gt_detections.Noise.create(center_px=8.0, depth_m=1.5, velocity_mp
                                          fp=1, seed=2, num_fp_slots=4)
 
 
-def _weights(alpha=1.0, beta=0.5, delta=1.0, u=2000.0, temperature=1e-2):
+def _weights(alpha=1.0, beta=0.5, delta=1.0, u=2000.0, temperature=1e-2, smooth=(0.0, 0.0)):
   f = jnp.float32
   return soft_tracking.SoftWeights(alpha=f(alpha), beta=f(beta), delta=f(delta),
-                                   unmatched_cost=f(u), temperature=f(temperature))
+                                   unmatched_cost=f(u), temperature=f(temperature),
+                                   smooth_location=f(smooth[0]), smooth_velocity=f(smooth[1]))
 
 
 _track_clips = jax.jit(soft_tracking.track_clips,
@@ -55,7 +56,7 @@ def _camera_case(noisy: bool = False):
   noise = STUDY_NOISE if noisy else NOISE
   scene = camera_cases.scene_of(3)
   label = lambda f, e: gt_detections.detect_labelled(noise, f, None, None, e)
-  dets, inst = jax.vmap(label)(scene.frames, scene.extra)
+  dets, inst, _ = jax.vmap(label)(scene.frames, scene.extra)
   return scene, dets, inst
 
 
@@ -122,7 +123,7 @@ def test_low_temperature_is_the_hard_tracker_in_scene_mode():
   scene, dets, inst = _two_camera_case()
   cfg = tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
                                          track_thresh=0.1)
-  sw = _weights(beta=0.1, delta=1.0, u=1e3)
+  sw = _weights(beta=0.1, delta=1.0, u=1e3, smooth=(0.4, 0.3))   # and the smoothing gains
   track = functools.partial(scene_tracking.track_scene, file_detections.replay,
                             merge_rule='ray')
   _, hard = jax.jit(track)(None, scene, sw.hard(cfg))
@@ -175,6 +176,45 @@ def test_gradients_equal_finite_differences():
   heads = jax.jit(jax.grad(of_heads))(tuple(getattr(dets, n) for n in names))
   for name, g in zip(names, heads):
     assert np.isfinite(np.asarray(g)).all() and np.abs(np.asarray(g)).max() > 0, name
+
+
+def _scene_losses(gains, reset):
+  """[2] the clip loss of _two_camera_case without and with the state terms (weight 1), its
+  detections 0.3 m off their truth in a fixed pattern, at smoothing gains [2], clips restarted
+  where reset [T]."""
+  scene, dets, inst = _two_camera_case()
+  swap = lambda x: jnp.swapaxes(jnp.asarray(x), 0, 1)                    # [C,T] -> [T,C]
+  truth = swap(dets.location)
+  sign = np.where((np.arange(8)[:, None, None] + np.arange(8)[None, None, :]) % 2, 1.0, -1.0)
+  off = jnp.asarray(sign[..., None] * np.asarray([0.3, 0.0, 0.2]), jnp.float32)   # [T,1,K,3]
+  noisy = jax.tree.map(swap, dets)
+  noisy = noisy.replace(location=noisy.location + off, velocity=noisy.velocity + off)
+  cfg = tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
+                                         track_thresh=0.1)
+  sw = _weights(alpha=0.01, beta=0.5, delta=1.0, u=10.0, temperature=1.0)
+  sw = sw.replace(smooth_location=gains[0], smooth_velocity=gains[1])
+  _, terms = soft_tracking.track_clips(sw, jax.tree.map(swap, scene.frames), noisy, swap(inst),
+                                       reset, cfg, mode='scene', det_truth=truth)
+  return jnp.stack([soft_tracking.clip_loss(terms), soft_tracking.clip_loss(terms, 1.0)])
+
+
+def test_smoothing_gains_gradients_and_what_pairs_cannot_see():
+  """The gains' gradients equal finite differences (assignment and state terms); on pairs
+  (clips of 2) the assignment terms give them none, and the velocity gain none at all: a gain
+  acts only on a track matched before, and on pairs that frame is the last one scored."""
+  gains = jnp.asarray([0.3, 0.2], jnp.float32)
+  jac, loss = jax.jit(jax.jacrev(_scene_losses)), jax.jit(_scene_losses)
+  clips, pairs = soft_tracking.clip_resets(8, 100), soft_tracking.clip_resets(8, 2)
+  g = np.asarray(jac(gains, clips))                                      # [loss, gain]
+  eps = 1e-3
+  for i in range(2):
+    e = np.eye(2, dtype=np.float32)[i] * eps
+    fd = np.asarray(loss(gains + e, clips) - loss(gains - e, clips)) / (2 * eps)
+    assert np.all(np.abs(g[:, i]) > 1e-4), i
+    np.testing.assert_allclose(g[:, i], fd, rtol=5e-2, atol=1e-5, err_msg=f'gain {i}')
+  on_pairs = np.asarray(jac(gains, pairs))
+  assert np.all(on_pairs[0] == 0.0)
+  assert on_pairs[1, 0] != 0.0 and on_pairs[1, 1] == 0.0
 
 
 def test_clip_terms_targets():

@@ -9,7 +9,9 @@ One training step is, inside one jit:
 With cfg.loss.clip_frames = T >= 2 a batch holds B clips of T consecutive frames (pipeline
 clips, leaves [B,T,...]): the network and its losses run on the B*T frames, and the association
 term is the clip loss through the soft tracker over each clip (association_loss.clip_loss)
-instead of the frame-pair loss.
+instead of the frame-pair loss. cfg.loss.remat = True runs the network in training one frame
+of the clips at a time, each under jax.checkpoint (`per_frame`): the backward pass holds one
+frame's activations (B images) instead of all B*T frames', for one more forward pass.
 """
 
 from __future__ import annotations
@@ -47,7 +49,10 @@ def forward(config, variables, batch, rng, train: bool):
   net = network.CFTrackNet(config)
   kwargs = dict(fusion_boxes=batch.boxes, train=train)
   args = (f.image, f.pre_image, pre_hm, f.pc_dep, f.calib, f.trans_output)
-  if train:
+  if train and clips is not batch and config.loss.get('remat', False):
+    outputs, new_stats = per_frame(net, variables, args, batch.boxes,
+                                   clips.aug_scale.shape[1])
+  elif train:
     outputs, updates = net.apply(variables, *args, mutable=['batch_stats'], **kwargs)
     new_stats = updates['batch_stats']
   else:
@@ -70,6 +75,30 @@ def forward(config, variables, batch, rng, train: bool):
           d.down_ratio)
     total = total + _assoc_weight(config) * terms['association']
   return total, terms, new_stats
+
+
+def per_frame(net, variables, args, boxes, num_frames: int):
+  """The network in training mode on B clips of T frames, one frame at a time.
+
+  args: CFTrackNet's inputs and boxes its fusion_boxes, leaves [B*T,...] (clip-major). Each
+  frame's B images are one BatchNorm batch (as each device's images are in CenterTrack's
+  multi-GPU training) and one `jax.checkpoint`-ed step of a lax.map, so the backward pass
+  recomputes a frame's activations instead of storing all T frames'. The new batch_stats are
+  the mean of the T frames' (one running-average update with their mean statistics). Returns
+  (outputs with leaves [B*T,...], new batch_stats).
+  """
+  per_t = lambda x: jnp.swapaxes(x.reshape((-1, num_frames) + x.shape[1:]), 0, 1)  # [T,B,...]
+  back = lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:])             # [B*T,...]
+
+  @jax.checkpoint
+  def one(xs):
+    frame_args, frame_boxes = xs
+    out, upd = net.apply(variables, *frame_args, fusion_boxes=frame_boxes, train=True,
+                         mutable=['batch_stats'])
+    return out, upd['batch_stats']
+
+  outputs, stats = jax.lax.map(one, jax.tree.map(per_t, (tuple(args), boxes)))
+  return jax.tree.map(back, outputs), jax.tree.map(lambda x: jnp.mean(x, 0), stats)
 
 
 def with_association_params(config, params: dict) -> dict:

@@ -71,6 +71,7 @@ def get_config() -> ml_collections.ConfigDict:
   ca.train_seeds = (100,)        # noise seeds of the fitted data (the evaluation's: `seeds`)
   ca.seeds = (0, 1, 2)
   ca.straight_through = False    # soft_tracking.SoftWeights.straight_through of the fits
+  ca.state_weight = 1.0          # scene mode: the state terms' weight (1/m) in the clip loss
   ca.merge = 'ray'               # scene mode's duplicate rule
   ca.max_detections = 128        # scene mode: merged detections per sample in the soft plan
   ca.num_slots = ml_collections.ConfigDict(dict(camera=64, scene=128))

@@ -17,7 +17,10 @@ Times are medians over `repeats` runs after a warm-up (compilation excluded).
 With `train_lengths`, the whole train step of configs/synthetic_small.py with the network
 (eval/bench/train.py's figures, `train_clip{T}_*`): `train_batch_clips` clips of T frames with
 the clip loss (cfg.loss.clip_frames = T), against `train_pair{T}_*`, the frame-pair loss on
-batches of as many frames (clips * T), so that the two see the same number of images per step.
+batches of as many frames (clips * T), so that the two see the same number of images per step;
+and `train_clip{T}_remat_*`, the clip step with the network run frame by frame under
+jax.checkpoint (cfg.loss.remat, cftrack_task.per_frame): its XLA temporaries against the clip
+step's are the memory that rematerialisation saves, its step time what it costs.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def _clips(lengths, clips: int):
   scene = bench_track.synthetic_scene(frames=clips * t_max, input_hw=(64, 112))
   noise = gt_detections.Noise.create(**NOISE)
   label = jax.jit(jax.vmap(lambda f, e: gt_detections.detect_labelled(noise, f, None, None, e)))
-  dets, inst = label(scene.frames, scene.extra)
+  dets, inst, _ = label(scene.frames, scene.extra)
   out = {}
   for t in lengths:
     cut = lambda x, t=t: x[:clips * t_max].reshape((clips, t_max) + x.shape[1:])[:, :t]
@@ -58,11 +61,13 @@ def bench_clip_train(lengths=(2, 4, 8), clips: int = 2, steps: int = 3) -> dict:
   """The network train step on clips against frame pairs (module docstring)."""
   out = {'train_batch_clips': clips}
   for t in lengths:
-    for name, clip_frames, batch in ((f'train_clip{t}', t, clips), (f'train_pair{t}', 0,
-                                                                      clips * t)):
+    for name, clip_frames, batch, remat in ((f'train_clip{t}', t, clips, False),
+                                            (f'train_clip{t}_remat', t, clips, True),
+                                            (f'train_pair{t}', 0, clips * t, False)):
       cfg = bench_train.prepare(synthetic_small.get_config(), 4, max(lengths) + 4)
       cfg.loss.association = 1.0
       cfg.loss.clip_frames = clip_frames
+      cfg.loss.remat = remat
       cfg.batch_size = batch
       figures = bench_train.bench_config(cfg, name, steps)
       out.update({k: v for k, v in figures.items()
