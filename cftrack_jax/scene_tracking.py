@@ -227,12 +227,8 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   within each camera; they are ranked by score across cameras here.
   """
   valid_sample = frames.valid[0]
-  now = frames.timestamp[0]
-  wd, _ = merged(wd, to_global, cfg, merge_rule)
+  wd, _, predicted, costs = associated(tracks, wd, frames, to_global, before, cfg, merge_rule)
   d = wd.dets
-  # also where a coasting track goes
-  predicted = coast(tracks.location, tracks.velocity, tracking.elapsed(tracks, now))
-  costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
   slots = tracking.lifecycle(tracks, d, r2c, c2r, cfg)
@@ -244,6 +240,19 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
               velocity=pick(wd.velocity, tracks.velocity, cfg.smooth_velocity))
   out = world_output(new, valid_sample, cfg)
   return jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), out
+
+
+def associated(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_global,
+               before: types.TrackState, cfg: tracking.TrackConfig, merge_rule: str,
+               max_detections: int | None = None):
+  """What a sample's association reads: (wd merged (`merged`), the order [N] that sorted it,
+  predicted [M,3] the tracks moved to now by their velocity (`coast`, also where a coasting
+  track goes), Costs [N,M] (`scene_costs`))."""
+  wd, order = merged(wd, to_global, cfg, merge_rule, max_detections)
+  predicted = coast(tracks.location, tracks.velocity,
+                    tracking.elapsed(tracks, frames.timestamp[0]))
+  costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
+  return wd, order, predicted, costs
 
 
 def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frames: types.Frame,

@@ -328,14 +328,11 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   before = _views_before(tracks, frames.calib)
   dets = _zero_padding(dets, frames.valid[:, None])
   to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)
-  now = frames.timestamp[0]
-  wd, order = scene_tracking.merged(scene_tracking.lift(dets, to_global), to_global, cfg,
-                                    merge_rule, max_detections)
+  wd, order, predicted, costs = scene_tracking.associated(
+      tracks, scene_tracking.lift(dets, to_global), frames, to_global, before, cfg, merge_rule,
+      max_detections)
   det_inst_all, det_inst = det_inst, det_inst.reshape(-1)[order]
   d = wd.dets
-  predicted = scene_tracking.coast(tracks.location, tracks.velocity,
-                                   tracking.elapsed(tracks, now))
-  costs = scene_tracking.scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, d, det_inst, cfg, lp)
   plan = _plan(lp)

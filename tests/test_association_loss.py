@@ -4,6 +4,10 @@ gradients reach the weights and the heads, and `cftrack track` picks the learned
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -198,3 +202,44 @@ def test_per_frame_network_is_each_frames_own_pass():
   jax.tree.map(lambda a, w: np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=1e-4,
                                                        atol=1e-4), g, want_g)
   assert max(float(np.abs(np.asarray(x)).max()) for x in jax.tree.leaves(g)) > 1e-2
+
+
+def _per_frame_sharded_equals_unsharded():
+  """Run by the next test in a process with 2 host devices: per_frame's value and gradient on
+  inputs sharded over a 1-D 'data' mesh (train/sharding.py's layout: the B*T leading axis) equal
+  the unsharded ones, and the outputs stay sharded over the batch."""
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec  # pylint: disable=g-import-not-at-top
+  assert jax.device_count() == 2
+  b, t = 4, 3
+  rng = np.random.default_rng(0)
+  image = jnp.asarray(rng.normal(size=(b * t, 6, 6, 3)), jnp.float32)
+  scale = jnp.asarray(rng.uniform(0.5, 2.0, size=(b * t,)), jnp.float32)
+  boxes = jnp.asarray(rng.normal(size=(b * t, 1, 1, 2)), jnp.float32)
+  net = _TinyNet()
+  variables = net.init(jax.random.PRNGKey(0), image, scale, boxes)
+
+  def loss(params, image, scale, boxes):
+    out, _ = cftrack_task.per_frame(net, {**variables, 'params': params}, (image, scale), boxes,
+                                    t)
+    return jnp.sum(jnp.sin(out['hm'])), out['hm']
+
+  step = jax.jit(jax.value_and_grad(loss, has_aux=True))
+  (_, hm), g = step(variables['params'], image, scale, boxes)
+  mesh = Mesh(np.asarray(jax.devices()), ('data',))
+  shard = lambda x: jax.device_put(x, NamedSharding(mesh, PartitionSpec('data')))
+  (_, hm_s), g_s = step(variables['params'], shard(image), shard(scale), shard(boxes))
+  assert hm_s.sharding.spec == PartitionSpec('data'), hm_s.sharding
+  np.testing.assert_allclose(np.asarray(hm_s), np.asarray(hm), rtol=1e-5, atol=1e-6)
+  jax.tree.map(lambda a, w: np.testing.assert_allclose(np.asarray(a), np.asarray(w), rtol=1e-4,
+                                                       atol=1e-4), g_s, g)
+
+
+def test_per_frame_network_shards_over_the_batch():
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = {**os.environ, 'XLA_FLAGS': '--xla_force_host_platform_device_count=2',
+         'PYTHONPATH': root}
+  code = ('from tests.test_association_loss import _per_frame_sharded_equals_unsharded as f; '
+          'f(); print("ok")')
+  done = subprocess.run([sys.executable, '-c', code], cwd=root, env=env, capture_output=True,
+                        text=True, timeout=300, check=False)
+  assert done.returncode == 0 and done.stdout.strip().endswith('ok'), done.stderr[-3000:]
