@@ -162,16 +162,21 @@ class _TinyNet(nn.Module):
     return {'hm': nn.Dense(2)(jax.nn.relu(x)) * scale[:, None, None, None] + fusion_boxes}
 
 
-def test_per_frame_network_is_each_frames_own_pass():
-  """cftrack_task.per_frame (cfg.loss.remat): outputs, BatchNorm statistics and gradients are
-  those of the network applied to each frame's B images alone, reassembled clip-major."""
-  b, t = 2, 3
+def _tiny_case(b: int, t: int):
+  """(_TinyNet, its variables, (image, scale, boxes)) of B clips of T random frames [B*T,...]."""
   rng = np.random.default_rng(0)
   image = jnp.asarray(rng.normal(size=(b * t, 6, 6, 3)), jnp.float32)
   scale = jnp.asarray(rng.uniform(0.5, 2.0, size=(b * t,)), jnp.float32)
   boxes = jnp.asarray(rng.normal(size=(b * t, 1, 1, 2)), jnp.float32)
   net = _TinyNet()
-  variables = net.init(jax.random.PRNGKey(0), image, scale, boxes)
+  return net, net.init(jax.random.PRNGKey(0), image, scale, boxes), (image, scale, boxes)
+
+
+def test_per_frame_network_is_each_frames_own_pass():
+  """cftrack_task.per_frame (cfg.loss.remat): outputs, BatchNorm statistics and gradients are
+  those of the network applied to each frame's B images alone, reassembled clip-major."""
+  b, t = 2, 3
+  net, variables, (image, scale, boxes) = _tiny_case(b, t)
 
   def reference(params):
     outs, stats = [], []
@@ -211,12 +216,7 @@ def _per_frame_sharded_equals_unsharded():
   from jax.sharding import Mesh, NamedSharding, PartitionSpec  # pylint: disable=g-import-not-at-top
   assert jax.device_count() == 2
   b, t = 4, 3
-  rng = np.random.default_rng(0)
-  image = jnp.asarray(rng.normal(size=(b * t, 6, 6, 3)), jnp.float32)
-  scale = jnp.asarray(rng.uniform(0.5, 2.0, size=(b * t,)), jnp.float32)
-  boxes = jnp.asarray(rng.normal(size=(b * t, 1, 1, 2)), jnp.float32)
-  net = _TinyNet()
-  variables = net.init(jax.random.PRNGKey(0), image, scale, boxes)
+  net, variables, (image, scale, boxes) = _tiny_case(b, t)
 
   def loss(params, image, scale, boxes):
     out, _ = cftrack_task.per_frame(net, {**variables, 'params': params}, (image, scale), boxes,
