@@ -153,8 +153,8 @@ def _add_viz(p: argparse.ArgumentParser) -> None:
 
 
 def _add_bench(p: argparse.ArgumentParser) -> None:
-  p.add_argument('what', choices=('data', 'model', 'track', 'train', 'eval', 'forward_vs_torch',
-                                   'clip'))
+  from eval.bench import suite  # pylint: disable=g-import-not-at-top  (the registry: no JAX)
+  p.add_argument('what', choices=tuple(suite.BENCHMARKS))
   p.add_argument('--json', help='write the flat figures to this file')
   p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
 
