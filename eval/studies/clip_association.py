@@ -224,6 +224,9 @@ def study(train: association.EvalSet, heldout, modes, scfg, log=print) -> dict:
     if mode == 'scene':   # the clip fit's gains alone, on pixel-only's weights
       rows['pixel only, clip-trained gains'] = dict(
           rows['pixel only'], **{k: fits['clip-trained'][k] for k in GAINS})
+      age = f', max_age {c.longer_max_age}'   # the hard tracker's max_age, not fitted
+      for name in ('pixel only', 'clip-trained, no dustbin gate'):
+        rows[name + age] = dict(rows[name], max_age=c.longer_max_age)
     for es in heldout:
       per_seed = evaluate_rows(es, mode, base, rows, c.seeds, noise, c.merge, log)
       report['tables'][f'{es.name}, {mode} mode'] = {'rows': rows,
