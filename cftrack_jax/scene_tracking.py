@@ -126,10 +126,10 @@ def coast(location, velocity, dt) -> jax.Array:
 
 
 def smoothed(taken, prior, matched, gain) -> jax.Array:
-  """[M,3] each slot's new value: where `matched` [M], gain * prior + (1 - gain) * taken (the
-  detection's value [M,3] blended with the track's prediction); elsewhere `taken` (a slot
+  """[M,...] each slot's new value: where `matched` [M], gain * prior + (1 - gain) * taken (the
+  detection's value [M,...] blended with the track's prediction); elsewhere `taken` (a slot
   opened, coasting or empty: its own rule). gain [] in [0, 1): 0 takes the detection's."""
-  return jnp.where(matched[:, None], gain * prior + (1.0 - gain) * taken, taken)
+  return tracking.take_where(matched, gain * prior + (1.0 - gain) * taken, taken)
 
 
 def image_wh(calib) -> jax.Array:

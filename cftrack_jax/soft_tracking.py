@@ -208,8 +208,7 @@ def _blend(plan: _Plan, slots: tracking.Slots, det_value, old_value, straight_th
   soft = tracking.take_where(opened, det_value[src], tracking.take_where(stays, avg, old_value))
   if not straight_through:
     return soft
-  taken = det_value[src]
-  taken = jnp.where(slots.matched.reshape(shape), gain * old_value + (1.0 - gain) * taken, taken)
+  taken = scene_tracking.smoothed(det_value[src], old_value, slots.matched, gain)
   hard = tracking.take_where(slots.take, taken, old_value)
   return hard + (soft - jax.lax.stop_gradient(soft))
 
@@ -344,9 +343,7 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   valid = frames.valid[0]
   out = scene_tracking.world_output(new, valid, cfg)
   if det_truth is not None:
-    c, k = det_truth.shape[:2]
-    zeros = jnp.zeros((c, k))
-    truth = jax.vmap(world.camera_to_world)(det_truth, zeros, det_truth, to_global)[0]
+    truth = geometry.transform_points(to_global, det_truth)                      # [C,K,3]
     flat_inst = jnp.where(frames.valid[:, None], det_inst_all, -1).reshape(-1)
     err, n = state_terms(new.location, new.id >= 0, inst, truth.reshape(-1, 3), flat_inst)
     terms = terms.replace(state_err=err, states=n)
