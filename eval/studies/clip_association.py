@@ -12,7 +12,8 @@ distinct from the evaluation's). The loss is the same for two horizons:
 
 Each fitted set is then the hard tracker's (alpha, beta, delta, u as cfg.track.max_cost, and
 the gains as cfg.track.smooth_location / smooth_velocity). The gains act only on a track matched
-before, so the pair view cannot fit them (their gradient there is 0).
+before, so on pairs the assignment terms give them no gradient, the state terms
+(`state_weight`) see only the location gain's first step, and the velocity gain none at all.
 It is scored by the devkit on held-out synthetic mini_val and the real six-camera fixture, in
 camera and in scene mode, over the evaluation noise seeds. Beside them run pixel-only (beta =
 delta = 0) and the noise-matched analytic weights (association.matched_weights). The
@@ -130,8 +131,8 @@ def fit(data, cfg: tracking.TrackConfig, mode: str, clip_frames: int, steps: int
   scene mode also the GAINS, and the loss at the first and the last step.
 
   Camera mode has no smoothing gains (its state keeps no ego motion). In scene mode the gains
-  act only on a track matched before, so on pairs (clip_frames = 2) their gradient is 0 and
-  they keep INIT's values: only clips longer than two frames can fit them."""
+  act only on a track matched before: on pairs (clip_frames = 2) the velocity gain keeps INIT's
+  value, and the location gain is fitted by the state terms alone (module docstring)."""
   t0 = time.perf_counter()
   theta, values = _fit(theta_of(INIT), *data, cfg, mode, clip_frames, merge_rule,
                        max_detections, steps, lr, straight_through, float(state_weight))
