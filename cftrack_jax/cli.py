@@ -42,6 +42,8 @@ _STUDIES = {
                    "demo's set-up (or a variant of it), one devkit score per checkpoint"),
     'radar-depth': ('eval.studies.radar_depth', "a trained network's depth error, primary head "
                     'against the radar secondary head, for objects with and without radar'),
+    'capacity': ('eval.studies.capacity', "scene mode's track pool: num_slots x max_age on "
+                 'six-camera ground truth, noise-free and noisy, with what each pool lost'),
 }
 # The project's error types (module, class name): bad input, printed as one line. Only a class
 # whose module is imported can have been raised, so none is imported to catch it.
@@ -74,10 +76,13 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
                  'scenes do (default 1; 0: all equal)')
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',),
                  help='comma-separated camera channels (default CAM_FRONT)')
+  from cftrack_jax.data import synth_world  # pylint: disable=g-import-not-at-top (numpy only)
   p.add_argument('--seed', type=int, default=0)
-  p.add_argument('--preset', default='default', choices=('default', 'demo'),
-                 help="the world: 'default' (the hard one) or 'demo' (objects within 40 m "
-                 'ahead, sparser, a radar that sees more; README, "The demo")')
+  p.add_argument('--preset', default='default', choices=tuple(synth_world.PRESETS),
+                 help="the world: 'default' (the hard one), 'demo' (objects within 40 m "
+                 'ahead, sparser, a radar that sees more; README, "The demo") or \'dense\' (a '
+                 'crowded street: full parking, traffic in every lane, packed sidewalks, a median '
+                 'of cones and barriers; over 100 evaluable objects per sample in six cameras)')
 
 
 def _add_convert(p: argparse.ArgumentParser) -> None:
@@ -245,6 +250,18 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--seeds', type=_numbers(int), default=_join(ca.seeds),
                  help='noise seeds of the held-out tables')
 
+  q = studies['capacity']
+  q.add_argument('--root', action='append', required=True,
+                 help='a six-camera nuScenes-layout dataroot (repeat for several); its mini_val')
+  q.add_argument('--version', default=c.version, help='nuScenes version')
+  q.add_argument('--slots', default='128,256,512', help='num_slots values')
+  q.add_argument('--ages', default='2,4,6,10,20,50', help='max_age values')
+  q.add_argument('--noise', default=noise(c.noise),
+                 help="the noisy rows' gt noise k=v,... (the association study's)")
+  q.add_argument('--seeds', default='0', help='noise seeds of the noisy rows')
+  q.add_argument('--out', default='runs/study/capacity.json',
+                 help='report JSON (kept row by row; a rerun runs only new rows) and .md')
+
   q = studies['demo-curve']
   q.add_argument('--name', required=True, help='the run: WORKDIR/NAME')
   q.add_argument('--workdir', default='runs/demo_curve', help='runs and the shared world')
@@ -252,8 +269,10 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--every', type=int, default=600, help='steps between scored checkpoints')
   q.add_argument('--override', action='append', default=[], metavar='KEY=VALUE',
                  help='a config override, e.g. fusion.radar=False or data.input_w=320 (repeat)')
-  q.add_argument('--preset', default='default', choices=('default', 'demo'),
-                 help="the synthetic world's preset (WORKDIR/world or WORKDIR/world_demo)")
+  from cftrack_jax.data import synth_world  # pylint: disable=g-import-not-at-top (numpy only)
+  q.add_argument('--preset', default='default', choices=tuple(synth_world.PRESETS),
+                 help="the synthetic world's preset (WORKDIR/world, or WORKDIR/world_PRESET "
+                 'for the others)')
   q.add_argument('--dataroot', default=None,
                  help='train and score on this synthetic world instead (mini_train, mini_val)')
 

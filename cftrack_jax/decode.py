@@ -137,6 +137,13 @@ def decode(outputs: Mapping[str, jax.Array], frame: types.Frame, k: int,
       valid=jnp.all(dim > 0, -1))
 
 
+def beyond_k(hm, k: int, thresh: float) -> jax.Array:
+  """[] i32 the peaks of one image's heatmap logits hm [Ho,Wo,C] (after `nms`) that score above
+  thresh and that the top-K of `decode` leaves out: the detections cfg.decode.K cannot hold."""
+  heat = nms(jax.nn.sigmoid(hm))
+  return jnp.maximum(jnp.sum(heat > thresh) - k, 0).astype(jnp.int32)
+
+
 @functools.partial(jax.jit, static_argnames=('k', 'velocity_mode', 'amodal_origin'))
 def decode_batch(outputs: Mapping[str, jax.Array], frame: types.Frame, k: int,
                  velocity_mode: str = 'paper', amodal_origin: str = 'bbox') -> types.Detections:

@@ -119,11 +119,13 @@ def _boxes(outputs, trans, size, rot, vel, sample_tokens, kind: str) -> dict[str
 
 
 def results_dict(per_sequence: Iterable[Mapping[str, list[dict]]], all_sample_tokens: Iterable[str],
-                 kind: str = 'tracking', meta: Mapping[str, bool] | None = None) -> dict:
+                 kind: str = 'tracking', meta: Mapping[str, bool] | None = None,
+                 cut: dict | None = None) -> dict:
   """Pools sequences into the submission dict {'meta': ..., 'results': {token: [...]}}.
 
-  Every token of all_sample_tokens is present; a sample keeps its 500 best boxes by score.
-  A token produced by a sequence but absent from all_sample_tokens raises ExportError.
+  Every token of all_sample_tokens is present; a sample keeps its 500 best boxes by score
+  (nuScenes' limit); cut, when given, gets {token: boxes left out} of each sample that had
+  more. A token produced by a sequence but absent from all_sample_tokens raises ExportError.
   """
   key = 'tracking_score' if kind == 'tracking' else 'detection_score'
   results: dict[str, list[dict]] = {tok: [] for tok in all_sample_tokens}
@@ -134,6 +136,8 @@ def results_dict(per_sequence: Iterable[Mapping[str, list[dict]]], all_sample_to
       results[token].extend(rows)
   for token, rows in results.items():
     rows.sort(key=lambda b: -b[key])
+    if cut is not None and len(rows) > MAX_BOXES_PER_SAMPLE:
+      cut[token] = len(rows) - MAX_BOXES_PER_SAMPLE
     del rows[MAX_BOXES_PER_SAMPLE:]
   return {'meta': dict(META if meta is None else meta), 'results': results}
 

@@ -17,8 +17,9 @@ matching lets a new object near a parked row take a neighbour's track). Noise (`
 * velocity_mps: std of the velocity noise on the camera x and z axes (m/s);
 * drop: the probability that a true box is missed;
 * fp: the expected number of false boxes per frame (each of `num_fp_slots` slots fires with
-  probability fp / num_fp_slots): a random position, the size and class of a random true box (a
-  car's if there is none), depth 5..50 m, zero velocity and displacement;
+  probability fp / num_fp_slots; the slots are sized from fp, `fp_slots`, so that none is
+  ever short): a random position, the size and class of a random true box (a car's if there is
+  none), depth 5..50 m, zero velocity and displacement;
 * seed: the random stream; the key of a frame is fold_in(key(seed), extra.index) (threefry:
   the same draws whatever the scene batch, vmapped or not, unlike 'rbg').
 
@@ -32,6 +33,8 @@ ground truth; the tracker coasts over such a gap and the devkit interpolates bot
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +46,13 @@ from cftrack_jax import types
 
 NOISE_KEYS = ('center_px', 'depth_m', 'velocity_mps', 'drop', 'fp', 'seed')
 NEW_SHIFT = -1e5   # full-res px: the displacement of an object with no earlier sighting
+MIN_FP_SLOTS = 8   # false-box slots per frame at least (the draws of fp <= 4 depend on it)
+
+
+def fp_slots(fp: float) -> int:
+  """The false-box slots a frame needs for `fp` expected false boxes: MIN_FP_SLOTS, or 2 fp
+  when that is more (each slot then fires with probability fp / slots <= 1/2)."""
+  return max(MIN_FP_SLOTS, math.ceil(2.0 * fp))
 
 
 @struct.dataclass
@@ -54,19 +64,26 @@ class Noise:
   drop: jax.Array
   fp: jax.Array
   seed: jax.Array
-  num_fp_slots: int = struct.field(pytree_node=False, default=8)
+  num_fp_slots: int = struct.field(pytree_node=False, default=MIN_FP_SLOTS)
 
   @classmethod
-  def create(cls, num_fp_slots: int = 8, **kw) -> 'Noise':
-    """Noise from keyword values (missing keys are 0); unknown keys raise ValueError."""
+  def create(cls, num_fp_slots: int | None = None, **kw) -> 'Noise':
+    """Noise from keyword values (missing keys are 0); unknown keys or values out of range
+    raise ValueError. num_fp_slots: default `fp_slots(fp)`; fewer slots than fp is refused
+    (they could not hold the false boxes asked for)."""
     _check_noise(kw)
+    fp = float(kw.get('fp', 0.0))
+    num_fp_slots = fp_slots(fp) if num_fp_slots is None else int(num_fp_slots)
+    if fp > num_fp_slots:
+      raise ValueError(f'noise fp={fp:g} false boxes per frame do not fit {num_fp_slots} '
+                       'false-box slots')
     f = lambda k: jnp.float32(kw.get(k, 0.0))
     return cls(center_px=f('center_px'), depth_m=f('depth_m'),
                velocity_mps=f('velocity_mps'), drop=f('drop'), fp=f('fp'),
                seed=jnp.int32(int(kw.get('seed', 0))), num_fp_slots=num_fp_slots)
 
   @classmethod
-  def parse(cls, text: str, num_fp_slots: int = 8) -> 'Noise':
+  def parse(cls, text: str, num_fp_slots: int | None = None) -> 'Noise':
     """From the command line's 'k=v,k=v' (e.g. 'center_px=2,drop=0.1,seed=3')."""
     return cls.create(num_fp_slots=num_fp_slots, **cls.parse_values(text))
 
@@ -92,6 +109,12 @@ def _check_noise(kw) -> None:
   bad = sorted(set(kw) - set(NOISE_KEYS))
   if bad:
     raise ValueError(f'unknown noise key(s) {bad}; known: {list(NOISE_KEYS)}')
+  for key, value in kw.items():
+    if not math.isfinite(float(value)):
+      raise ValueError(f'noise {key} must be a finite number, got {value}')
+  seed = float(kw.get('seed', 0))
+  if seed != int(seed) or not 0 <= seed < 2 ** 31:
+    raise ValueError(f'noise seed must be an integer in [0, 2^31), got {kw["seed"]}')
   for key in ('center_px', 'depth_m', 'velocity_mps', 'fp'):
     if float(kw.get(key, 0.0)) < 0:
       raise ValueError(f'noise {key} must be >= 0, got {kw[key]}')

@@ -6,8 +6,10 @@
 `detect(variables, frame, pre_hm, pre_image, extra)` runs CFTrackNet on one frame (batch of one
 inside the scan; `vmap` over scenes and cameras batches it), with the frustum fusion driven by
 the primary heads' top-K, and decodes the top-K detections (secondary depth and rotation, amodal
-centre decoded as config.decode.amodal_origin says, camera-frame 3D boxes). `extra` is unused
-(the ground-truth detector's slot).
+centre decoded as config.decode.amodal_origin says, camera-frame 3D boxes), and returns them
+with the number of peaks above config.track.track_thresh that the K slots could not hold
+(decode.beyond_k; tracking.Lost.detections). `extra` is unused (the ground-truth detector's
+slot).
 """
 
 from __future__ import annotations
@@ -26,14 +28,17 @@ def make_detect_fn(config):
   k = int(config.decode.K)
   velocity_mode = config.decode.velocity_mode
   amodal_origin = config.decode.get('amodal_origin', 'bbox')
+  thresh = float(config.track.get('track_thresh', 0.1))
 
-  def detect(variables, frame: types.Frame, pre_hm, pre_image, extra) -> types.Detections:
+  def detect(variables, frame: types.Frame, pre_hm, pre_image, extra
+             ) -> tuple[types.Detections, jax.Array]:
     del extra
     add = lambda x: x[None]
     outputs = net.apply(variables, add(frame.image), add(pre_image), add(pre_hm),
                         add(frame.pc_dep), add(frame.calib), add(frame.trans_output))
     one = {name: out[0] for name, out in outputs.items() if name != 'pc_hm'}
-    return decode.decode(one, frame, k, velocity_mode, amodal_origin)
+    return (decode.decode(one, frame, k, velocity_mode, amodal_origin),
+            decode.beyond_k(one['hm'], k, thresh))
 
   return detect
 

@@ -75,7 +75,8 @@ class WorldOutput:
 
   id: [M] i32 unique in the scene; score: [M]; cls, attribute: [M] i32; location: [M,3]
   global (m); dim: [M,3] (h, w, l); yaw: [M] global heading (rad); velocity: [M,3] global
-  (m/s); age: [M] i32; valid: [M] bool.
+  (m/s); age: [M] i32; valid: [M] bool; lost: tracking.Lost, what the sample's buffers
+  could not hold (all its cameras together).
   """
   id: jax.Array
   score: jax.Array
@@ -87,6 +88,7 @@ class WorldOutput:
   velocity: jax.Array
   age: jax.Array
   valid: jax.Array
+  lost: tracking.Lost
 
 
 @struct.dataclass
@@ -216,7 +218,7 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackSta
 
 
 def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_global,
-           before: types.TrackState, cfg: tracking.TrackConfig, merge_rule: str
+           before: types.TrackState, cfg: tracking.TrackConfig, merge_rule: str, dets_lost=0
            ) -> tuple[WorldTracks, WorldOutput]:
   """One scene-mode step after detection: merge, associate, lifecycle, report.
 
@@ -224,10 +226,12 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   padding (valid False) leaves the state unchanged and reports nothing. before: camera_views of
   the tracks at the previous sample (step's, for its pre_hm). merge_rule:
   world.merge_duplicates' rule (cfg.track.merge). Detections must be sorted by descending score
-  within each camera; they are ranked by score across cameras here.
+  within each camera; they are ranked by score across cameras here. dets_lost: [] the
+  detections the cameras' K slots could not hold (tracking.Lost.detections).
   """
   valid_sample = frames.valid[0]
-  wd, _, predicted, costs = associated(tracks, wd, frames, to_global, before, cfg, merge_rule)
+  wd, _, predicted, costs, _ = associated(tracks, wd, frames, to_global, before, cfg,
+                                          merge_rule)
   d = wd.dets
   r2c = association.match(costs, cfg.matcher)
   c2r = association.col_to_row(r2c, tracks.id.shape[0])
@@ -238,7 +242,7 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   new = after(tracks, slots, wd, frames, to_global,
               location=pick(wd.location, predicted, cfg.smooth_location),
               velocity=pick(wd.velocity, tracks.velocity, cfg.smooth_velocity))
-  out = world_output(new, valid_sample, cfg)
+  out = world_output(new, valid_sample, cfg, tracking.Lost.of(slots, dets_lost, valid_sample))
   return jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), out
 
 
@@ -247,12 +251,13 @@ def associated(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to
                max_detections: int | None = None):
   """What a sample's association reads: (wd merged (`merged`), the order [N] that sorted it,
   predicted [M,3] the tracks moved to now by their velocity (`coast`, also where a coasting
-  track goes), Costs [N,M] (`scene_costs`))."""
-  wd, order = merged(wd, to_global, cfg, merge_rule, max_detections)
+  track goes), Costs [N,M] (`scene_costs`), beyond [] i32 the merged detections that
+  max_detections could not hold)."""
+  wd, order, beyond = merged(wd, to_global, cfg, merge_rule, max_detections)
   predicted = coast(tracks.location, tracks.velocity,
                     tracking.elapsed(tracks, frames.timestamp[0]))
   costs = scene_costs(wd, tracks, before, predicted, to_global, frames.calib, cfg)
-  return wd, order, predicted, costs
+  return wd, order, predicted, costs, beyond
 
 
 def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frames: types.Frame,
@@ -272,24 +277,29 @@ def after(tracks: WorldTracks, slots: tracking.Slots, wd: WorldDetections, frame
 
 
 def merged(wd: WorldDetections, to_global, cfg: tracking.TrackConfig, merge_rule: str,
-           max_detections: int | None = None) -> tuple[WorldDetections, jax.Array]:
+           max_detections: int | None = None
+           ) -> tuple[WorldDetections, jax.Array, jax.Array]:
   """(wd with cross-camera duplicates and detections at or below track_thresh invalid, in
-  descending score order, the order [N] i32 that sorted it); max_detections: keep the first N
-  only (None: all)."""
+  descending score order, the order [N] i32 that sorted it, beyond [] i32 the valid merged
+  detections cut by max_detections); max_detections: keep the first N only (None: all)."""
   d = wd.dets
   keep = world.merge_duplicates(
       wd.location, d.dim, wd.yaw, d.cls, d.score, wd.camera,
       d.valid & (d.score > cfg.track_thresh), rule=merge_rule, cam_to_global_mat=to_global)
   order = jnp.argsort(jnp.where(keep, -d.score, jnp.inf), stable=True)[:max_detections]
-  return jax.tree.map(lambda x: x[order], wd.replace(dets=d.replace(valid=keep))), order
+  beyond = (jnp.sum(keep) - jnp.sum(keep[order])).astype(jnp.int32)
+  return (jax.tree.map(lambda x: x[order], wd.replace(dets=d.replace(valid=keep))), order,
+          beyond)
 
 
-def world_output(new: WorldTracks, sample_valid, cfg: tracking.TrackConfig) -> WorldOutput:
+def world_output(new: WorldTracks, sample_valid, cfg: tracking.TrackConfig,
+                 lost: tracking.Lost | None = None) -> WorldOutput:
   """The WorldOutput of the tracks after a sample (tracking.reported slots; none if not
-  sample_valid)."""
+  sample_valid); lost: the sample's tracking.Lost (default none)."""
   return WorldOutput(id=new.id, score=new.score, cls=new.cls, attribute=new.attribute,
                      location=new.location, dim=new.dim, yaw=new.yaw, velocity=new.velocity,
-                     age=new.age, valid=tracking.reported(new, cfg) & sample_valid)
+                     age=new.age, valid=tracking.reported(new, cfg) & sample_valid,
+                     lost=tracking.Lost.zeros() if lost is None else lost)
 
 
 def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame, extra,
@@ -304,10 +314,13 @@ def step(detect_fn: tracking.DetectFn, params, tracks: WorldTracks, frames: type
   pre_hm = jax.vmap(lambda v, t: tracking.render_pre_hm(v, t, input_hw, cfg.pre_thresh))(
       before, frames.trans_input)
   pre_image = jnp.where(tracks.time < 0, frames.image, tracks.pre_image)
-  dets = jax.vmap(detect_fn, (None, 0, 0, 0, 0))(params, frames, pre_hm, pre_image, extra)
+  dets, lost = tracking.detected(
+      jax.vmap(detect_fn, (None, 0, 0, 0, 0))(params, frames, pre_hm, pre_image, extra))
   dets = dets.replace(valid=dets.valid & frames.valid[:, None])
+  lost = jnp.sum(jnp.where(frames.valid, lost, 0))
   to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)      # [C,4,4]
-  new, out = update(tracks, lift(dets, to_global), frames, to_global, before, cfg, merge_rule)
+  new, out = update(tracks, lift(dets, to_global), frames, to_global, before, cfg, merge_rule,
+                    lost)
   return (new, (out, dets)) if return_detections else (new, out)
 
 

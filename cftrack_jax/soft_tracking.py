@@ -268,7 +268,8 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
   new = SoftState(tracks=new, exist=_existence(plan, st.exist, slots), inst=inst)
   new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, st)
   terms = jax.tree.map(lambda x: jnp.where(frame.valid, x, jnp.zeros_like(x)), terms)
-  return new, (tracking.frame_output(new.tracks, frame.valid, cfg), terms)
+  lost = tracking.Lost.of(slots, 0, frame.valid)
+  return new, (tracking.frame_output(new.tracks, frame.valid, cfg, lost), terms)
 
 
 # ----------------------------------------------------------------------------- scene mode
@@ -327,7 +328,7 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
   before = _views_before(tracks, frames.calib)
   dets = _zero_padding(dets, frames.valid[:, None])
   to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)
-  wd, order, predicted, costs = scene_tracking.associated(
+  wd, order, predicted, costs, beyond = scene_tracking.associated(
       tracks, scene_tracking.lift(dets, to_global), frames, to_global, before, cfg, merge_rule,
       max_detections)
   det_inst_all, det_inst = det_inst, det_inst.reshape(-1)[order]
@@ -341,7 +342,7 @@ def scene_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_ins
                              location=soft(wd.location, predicted, cfg.smooth_location),
                              velocity=soft(wd.velocity, tracks.velocity, cfg.smooth_velocity))
   valid = frames.valid[0]
-  out = scene_tracking.world_output(new, valid, cfg)
+  out = scene_tracking.world_output(new, valid, cfg, tracking.Lost.of(slots, beyond, valid))
   if det_truth is not None:
     truth = geometry.transform_points(to_global, det_truth)                      # [C,K,3]
     flat_inst = jnp.where(frames.valid[:, None], det_inst_all, -1).reshape(-1)

@@ -6,13 +6,19 @@ slots (`types.TrackState`). Each frame:
 1. `render_pre_hm` draws the previous-detection heatmap from the active tracks (peak 1, radius
    from the input-space box, docs/reference.md §7.1);
 2. `detect_fn(params, frame, pre_hm, pre_image, extra) -> types.Detections` (the network +
-   fusion + decode, or perturbed ground truth, `gt_detections.detect`);
+   fusion + decode, or perturbed ground truth, `gt_detections.detect`), or (Detections, the
+   number of detections its K slots could not hold) (`detected`);
 3. `update`: detections with score <= track_thresh are ignored (CenterTrack's out_thresh), the
    rest are associated to the live tracks (`association.py`); a matched track takes the
    detection's values (age 1, active + 1); an unmatched detection with score > new_thresh opens
    a track with a fresh id, one with a lower score is dropped; an unmatched track coasts
    (age + 1, active 0) for at most `max_age` frames, either frozen (CenterTrack) or moved by its
-   own velocity (`propagate`).
+   own velocity (`propagate`). When no slot is free a new track takes a coasting track's slot
+   (`birth_order`), never a matched one's.
+
+Nothing is lost without a count: each frame's output carries `Lost`, what its fixed-size
+buffers could not hold (new tracks without a slot, coasting tracks evicted, detections beyond
+K), which `cftrack track` sums per scene and reports with the config key to raise (CAPACITY).
 
 Conventions that differ from the flags of CenterTrack's code:
 * `max_age` counts the frames a track may stay unmatched: 0 = die at once (CenterTrack's
@@ -109,7 +115,8 @@ class FrameOutput:
 
   id: [M] i32; score: [M]; cls: [M] i32; location: [M,3] camera-frame box centre; dim: [M,3]
   (h, w, l); rot_y: [M]; velocity: [M,3] camera frame; attribute: [M] i32; center: [M,2] and
-  bbox: [M,4] full-res px; age: [M] i32; valid: [M] bool.
+  bbox: [M,4] full-res px; age: [M] i32; valid: [M] bool; lost: Lost, what the frame's
+  buffers could not hold.
   """
   id: jax.Array
   score: jax.Array
@@ -123,6 +130,51 @@ class FrameOutput:
   bbox: jax.Array
   age: jax.Array
   valid: jax.Array
+  lost: 'Lost'
+
+
+@struct.dataclass
+class Lost:
+  """What one frame's fixed-size buffers could not hold, [] i32 each (camera mode: one camera's
+  frame; scene mode: the sample's cameras together; 0 on padding frames). `cftrack track` sums
+  them per scene into run.json and timing.json and warns, naming the key of CAPACITY.
+
+  births: detections that would have opened a track and found no slot (each of the M slots
+  held a track matched in this frame); evicted: coasting tracks ended before max_age to give
+  their slot to a new track (`lifecycle`); detections: detections above track_thresh beyond
+  the detector's K slots (a detect_fn's count, `detected`; in the soft scene tracker, the
+  merged detections beyond its max_detections).
+  """
+  births: jax.Array
+  evicted: jax.Array
+  detections: jax.Array
+
+  @classmethod
+  def of(cls, slots: 'Slots', detections, valid) -> 'Lost':
+    """The counts of a frame's lifecycle `slots` and the detector's `detections` count []; all
+    0 unless `valid` [] (a padding frame)."""
+    count = lambda x: jnp.where(valid, jnp.asarray(x, jnp.int32), 0)
+    return cls(births=count(slots.births_lost), evicted=count(jnp.sum(slots.evicted)),
+               detections=count(detections))
+
+  @classmethod
+  def zeros(cls, shape=()) -> 'Lost':
+    z = jnp.zeros(shape, jnp.int32)
+    return cls(births=z, evicted=z, detections=z)
+
+
+# The config key that sizes each buffer of Lost (what a warning tells the user to raise).
+CAPACITY = {'births': 'track.num_slots', 'evicted': 'track.num_slots',
+            'detections': 'decode.K'}
+
+
+def detected(result) -> tuple[types.Detections, jax.Array]:
+  """(Detections, lost []) of a detect_fn's result: Detections, or (Detections, lost) from a
+  detect_fn that counts the detections its K slots could not hold (inference.make_detect_fn)."""
+  if isinstance(result, types.Detections):
+    return result, jnp.zeros((), jnp.int32)
+  dets, lost = result
+  return dets, jnp.asarray(lost, jnp.int32)
 
 
 @struct.dataclass
@@ -191,54 +243,74 @@ class Slots(NamedTuple):
   """What one frame does to each of the M track slots (`lifecycle`).
 
   matched: [M] bool the slot took detection c2r; coast: [M] bool it stays unmatched (age + 1);
-  opened: [M] bool a new track opens in it; take: matched | opened; src: [M] i32 the detection
-  each taking slot copies (0 elsewhere); id, age, active: [M] i32 the slot's new values;
-  next_id: [] i32.
+  opened: [M] bool a new track opens in it; evicted: [M] bool the slot was coasting and a new
+  track took it (opened too); take: matched | opened; src: [M] i32 the detection each taking slot
+  copies (0 elsewhere); id, age, active: [M] i32 the slot's new values; next_id: [] i32;
+  births_lost: [] i32 the new tracks that found no slot (every slot held a matched track).
   """
   matched: jax.Array
   coast: jax.Array
   opened: jax.Array
+  evicted: jax.Array
   take: jax.Array
   src: jax.Array
   id: jax.Array
   age: jax.Array
   active: jax.Array
   next_id: jax.Array
+  births_lost: jax.Array
+
+
+def birth_order(free, coast, age, score) -> jax.Array:
+  """[M] i32 each slot's rank in the order new tracks take slots: the free ones first (slot
+  order, as CenterTrack fills its list), then the coasting ones, longest unseen first (largest
+  age) and lowest score first among equals, then the matched ones (never taken)."""
+  m = free.shape[0]
+  group = jnp.where(free, 0, jnp.where(coast, 1, 2))
+  order = jnp.lexsort((jnp.arange(m), score, -age, group))   # the last key sorts first
+  return jnp.zeros((m,), jnp.int32).at[order].set(jnp.arange(m, dtype=jnp.int32))
 
 
 def lifecycle(state, dets, r2c, c2r, cfg: TrackConfig) -> Slots:
   """CenterTrack's track lifecycle for one frame, with fixed shapes.
 
-  state: any track state with id, age, active [M] and next_id []; dets: K detections (valid,
-  score) in descending score order; r2c [K] / c2r [M]: the association (-1 = none). A matched
-  track takes its detection (age 1, active + 1); an unmatched detection with score > new_thresh
-  opens a track in a free slot (in score order, ids next_id, next_id + 1, ...); an unmatched
-  track coasts while its age stays <= max_age + 1; the rest of the slots are emptied (id -1).
+  state: any track state with id, age, active, score [M] and next_id []; dets: K detections
+  (valid, score) in descending score order; r2c [K] / c2r [M]: the association (-1 = none). A
+  matched track takes its detection (age 1, active + 1); an unmatched detection with score >
+  new_thresh opens a track (in score order, ids next_id, next_id + 1, ...) in a free slot, or,
+  when none is left, in the slot of a coasting track (`birth_order`: that track ends, counted
+  in `evicted`); one that finds neither (every slot matched) is counted in `births_lost`. An
+  unmatched track coasts while its age stays <= max_age + 1; the rest of the slots are emptied
+  (id -1). While the pool has room this is exactly CenterTrack's.
   """
   m = state.id.shape[0]
   live = state.id >= 0
   matched = c2r >= 0
-  coast = live & ~matched & (state.age <= cfg.max_age)  # age after this frame <= max_age + 1
-  # New tracks: unmatched confident detections fill the free slots in score order.
+  coasting = live & ~matched & (state.age <= cfg.max_age)  # age after this frame <= max_age + 1
+  # New tracks: unmatched confident detections take the slots in birth order, in score order.
   new_det = dets.valid & (r2c < 0) & (dets.score > cfg.new_thresh)
-  free = ~(matched | coast)
-  det_rank = jnp.cumsum(new_det) - 1                                  # [K]
-  slot_rank = jnp.where(free, jnp.cumsum(free) - 1, m)                # [M]
+  slot_rank = birth_order(~(matched | coasting), coasting, state.age, state.score)  # [M]
+  det_rank = jnp.cumsum(new_det) - 1                                            # [K]
   k = dets.score.shape[0]
   det_of_rank = jnp.full((m + 1,), -1, jnp.int32).at[
       jnp.where(new_det & (det_rank < m), det_rank, m)].set(jnp.arange(k, dtype=jnp.int32))
-  slot_det = det_of_rank.at[m].set(-1)[slot_rank]                   # [M] new det per free slot
-  opened = free & (slot_det >= 0)
+  slot_det = det_of_rank[slot_rank]                         # [M] the new detection per slot
+  opened = ~matched & (slot_det >= 0)
+  evicted = opened & coasting
+  coast = coasting & ~opened
   src = jnp.where(matched, c2r, jnp.where(opened, slot_det, 0))
   take = matched | opened
-  open_rank = jnp.cumsum(opened) - 1          # ids in free-slot order of the opened tracks
+  # A new track's id follows its detection's score rank (slot_rank is that rank where opened).
   new_id = jnp.where(matched | coast, state.id,
-                     jnp.where(opened, state.next_id + open_rank, -1)).astype(jnp.int32)
+                     jnp.where(opened, state.next_id + slot_rank, -1)).astype(jnp.int32)
+  births = jnp.sum(new_det).astype(jnp.int32)
   return Slots(
-      matched=matched, coast=coast, opened=opened, take=take, src=src, id=new_id,
+      matched=matched, coast=coast, opened=opened, evicted=evicted, take=take, src=src,
+      id=new_id,
       age=jnp.where(take, 1, jnp.where(coast, state.age + 1, 0)).astype(jnp.int32),
       active=jnp.where(matched, state.active + 1, jnp.where(opened, 1, 0)).astype(jnp.int32),
-      next_id=(state.next_id + jnp.sum(opened)).astype(jnp.int32))
+      next_id=(state.next_id + jnp.sum(opened)).astype(jnp.int32),
+      births_lost=births - jnp.sum(opened).astype(jnp.int32))
 
 
 def elapsed(tracks, now) -> jax.Array:
@@ -253,12 +325,13 @@ def take_where(take, new, old):
 
 
 def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
-           cfg: TrackConfig) -> tuple[types.TrackState, FrameOutput]:
+           cfg: TrackConfig, dets_lost=0) -> tuple[types.TrackState, FrameOutput]:
   """One tracker step (CenterTrack's Tracker.step with fixed shapes).
 
   Args:
     state: M track slots. dets: K detections in descending score order. frame: the current
-      frame (calib, image, timestamp, valid are read). cfg: TrackConfig.
+      frame (calib, image, timestamp, valid are read). cfg: TrackConfig. dets_lost: [] the
+      detections the detector could not hold (Lost.detections).
   Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
   """
   dt = elapsed(state, frame.timestamp)
@@ -280,7 +353,7 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
       rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
       age=slots.age, active=slots.active, next_id=slots.next_id,
       pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
-  out = frame_output(new, frame.valid, cfg)
+  out = frame_output(new, frame.valid, cfg, Lost.of(slots, dets_lost, frame.valid))
   return jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state), out
 
 
@@ -291,12 +364,15 @@ def reported(tracks, cfg: TrackConfig) -> jax.Array:
           & (tracks.score > cfg.track_thresh))
 
 
-def frame_output(new: types.TrackState, frame_valid, cfg: TrackConfig) -> FrameOutput:
-  """The FrameOutput of the state after a frame (`reported` slots; none if not frame_valid)."""
+def frame_output(new: types.TrackState, frame_valid, cfg: TrackConfig,
+                 lost: Lost | None = None) -> FrameOutput:
+  """The FrameOutput of the state after a frame (`reported` slots; none if not frame_valid);
+  lost: the frame's Lost (default none)."""
   return FrameOutput(
       id=new.id, score=new.score, cls=new.cls, location=new.location, dim=new.dim,
       rot_y=new.rot_y, velocity=new.velocity, attribute=new.attribute, center=new.center,
-      bbox=new.bbox, age=new.age, valid=reported(new, cfg) & frame_valid)
+      bbox=new.bbox, age=new.age, valid=reported(new, cfg) & frame_valid,
+      lost=Lost.zeros() if lost is None else lost)
 
 
 # ----------------------------------------------------------------------------- scenes
@@ -308,7 +384,7 @@ def step(detect_fn: DetectFn, params, state: types.TrackState, frame: types.Fram
   """
   pre_hm = render_pre_hm(state, frame.trans_input, frame.image.shape[:2], cfg.pre_thresh)
   pre_image = jnp.where(state.time < 0, frame.image, state.pre_image)
-  dets = detect_fn(params, frame, pre_hm, pre_image, extra)
+  dets, dets_lost = detected(detect_fn(params, frame, pre_hm, pre_image, extra))
   if dets.score.ndim != 1:
     raise ValueError(f'detect_fn must return unbatched Detections [K], got score shape '
                      f'{dets.score.shape}')
@@ -316,7 +392,7 @@ def step(detect_fn: DetectFn, params, state: types.TrackState, frame: types.Fram
   # image, false positives of perturbed ground truth, a file's boxes): masked here, once, so
   # that the recorded detections, the exports and the replays all see an empty frame.
   dets = dets.replace(valid=dets.valid & frame.valid)
-  new, out = update(state, dets, frame, cfg)
+  new, out = update(state, dets, frame, cfg, dets_lost)
   return (new, (out, dets)) if return_detections else (new, out)
 
 
@@ -367,7 +443,8 @@ def camera_id_base(camera_index) -> np.ndarray:
   return np.asarray(camera_index, np.int32) * ID_BLOCK
 
 
-__all__ = ['ID_BLOCK', 'TrackConfig', 'FrameOutput', 'Scene', 'init_state', 'render_pre_hm',
-           'coast', 'lifecycle', 'elapsed', 'take_where', 'reported', 'frame_output', 'update',
-           'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
-           'track_scene_jit', 'track_scenes_jit', 'step_jit']
+__all__ = ['ID_BLOCK', 'CAPACITY', 'TrackConfig', 'FrameOutput', 'Lost', 'detected', 'Scene',
+           'init_state', 'render_pre_hm', 'coast', 'Slots', 'birth_order', 'lifecycle',
+           'elapsed', 'take_where', 'reported', 'frame_output', 'update', 'step', 'track_scene',
+           'track_scenes', 'track_scene_loop', 'camera_id_base', 'track_scene_jit',
+           'track_scenes_jit', 'step_jit']

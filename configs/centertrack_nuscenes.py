@@ -20,4 +20,6 @@ def get_config():
   a.hm_disturb, a.lost_disturb, a.fp_disturb = 0.05, 0.4, 0.1
   c.track.track_thresh = 0.1         # CenterTrack's nuScenes test setting (new_thresh 0.3)
   c.track.mode = 'camera'            # CenterTrack tracks each camera alone
+  c.track.num_slots = 128            # per camera
+  c.track.max_age = 2                # camera mode's coasting (cftrack study association)
   return c

@@ -14,7 +14,10 @@ def track_config() -> ml_collections.ConfigDict:
   """cfg.track, the tracker's settings (cftrack_jax/tracking.py): also the defaults that
   tracking.TrackConfig.from_config gives any key a partial cfg.track leaves out."""
   t = ml_collections.ConfigDict()
-  t.num_slots = 128                  # M
+  # M track slots: scene mode's one pool for all six cameras (camera mode: per camera). Chosen
+  # by `cftrack study capacity` (docs/capacity_study.md) to hold every object of the densest
+  # scene measured with room for the noise's false tracks; every overflow is counted.
+  t.num_slots = 512
   # Weights/coasting chosen on synthetic mini_train: cftrack study association
   t.alpha = 1.0                      # px^-2
   t.beta = 0.0                       # m^-2
@@ -25,7 +28,8 @@ def track_config() -> ml_collections.ConfigDict:
   t.new_thresh = 0.3
   t.track_thresh = 0.1
   t.pre_thresh = 0.1
-  t.max_age = 2                      # frames an unmatched track coasts (0: it dies at once)
+  t.max_age = 6                      # frames an unmatched track coasts (0: it dies at once);
+                                     # scene mode's, from the capacity study
   t.propagate = False                # True: move unmatched tracks with their velocity
   t.matcher = 'greedy'               # 'greedy' or 'hungarian'
   t.report_lost = False              # True: also report the coasting tracks

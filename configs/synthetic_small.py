@@ -40,6 +40,7 @@ def get_config():
   # as its target was built, not from the sub-pixel centre (the reference's bias of ~1/2 pixel).
   c.decode.amodal_origin = 'peak'
   c.track.num_slots = 48
+  c.track.max_age = 2              # camera mode's coasting (cftrack study association)
   c.track.mode = 'camera'          # one camera (CAM_FRONT): CenterTrack's per-camera tracker
   # The learning rate drops 10x after 2/3 of the run (40 of the 60 epochs total_steps stands for):
   # a short run must reach its low-rate phase (measured after 898 steps: 200 more at 2e-4 take

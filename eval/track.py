@@ -410,11 +410,78 @@ def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int, with_gt: 
 
 
 def file_extras(results: dict, cfg) -> Callable[[list], types.Detections]:
-  """A detections file as track_split's extras: scene groups -> Detections [S,C,T,K]."""
+  """A detections file as track_split's extras: scene groups -> Detections [S,C,T,K], K sized
+  from the file (cfg.decode.K, or the most boxes of any of its samples when that is more)."""
   image_wh = (cfg.data.image_w, cfg.data.image_h)
+  k = max(int(cfg.decode.K), max((len(v) for v in results.values()), default=0))
   one = lambda seq: file_detections.sequence_detections(
-      results, seq.frames, seq.sample_tokens, image_wh, int(cfg.decode.K))
+      results, seq.frames, seq.sample_tokens, image_wh, k)
   return lambda groups: _stack([_stack([one(seq) for seq in group]) for group in groups])
+
+
+# ----------------------------------------------------------------------------- capacities
+# Every fixed-size buffer that `cftrack track` can fill: what it holds, and its config key
+# (tracking.CAPACITY for the tracker's; the reader's radar buffer, pipeline.SequenceData.lost).
+CAPACITIES = {
+    'births': ('detections that would have started a track found no track slot (each held a '
+               'track matched in that frame)',
+               tracking.CAPACITY['births']),
+    'evicted': ('coasting tracks were ended early to give their slot to a new track',
+                tracking.CAPACITY['evicted']),
+    'detections': ("detections above track_thresh did not fit the detector's K slots",
+                   tracking.CAPACITY['detections']),
+    'radar_points': ('radar points did not fit the per-frame radar buffer', 'data.max_pc'),
+    # nuScenes' limit of a submission, not a buffer of ours: the lowest-scored boxes go.
+    'tracking_export': ("tracks were left out of tracking_results.json by nuScenes' limit of "
+                        f'{export.MAX_BOXES_PER_SAMPLE} boxes per sample', None),
+    'detection_export': ("detections were left out of detection_results.json by nuScenes' "
+                         f'limit of {export.MAX_BOXES_PER_SAMPLE} boxes per sample',
+                         'decode.K'),
+}
+
+
+def lost_per_scene(results, cut: dict | None = None, radar: bool = True
+                   ) -> dict[str, dict[str, int]]:
+  """{scene name: {capacity of CAPACITIES: count}} of a tracked split (track_split's results):
+  the outputs' tracking.Lost summed over each scene's frames (and cameras), the radar points
+  each sequence's reader could not hold (SequenceData.lost['radar_points']; 0 unless `radar`,
+  a detector that reads them) and the boxes the export left out (cut: write_results')."""
+  out = {}
+  for groups, outs, _ in results:
+    for s, group in enumerate(groups):
+      counts = {name: int(np.sum(np.asarray(getattr(outs.lost, name))[s]))
+                for name in ('births', 'evicted', 'detections')}
+      counts['radar_points'] = int(sum(np.sum(seq.lost['radar_points']) for seq in group)
+                                   if radar else 0)
+      tokens = {t for seq in group for t in seq.sample_tokens}
+      for kind in ('tracking', 'detection'):
+        counts[f'{kind}_export'] = sum(n for t, n in (cut or {}).get(kind, {}).items()
+                                       if t in tokens)
+      out[group[0].scene_name] = counts
+  return out
+
+
+def capacity_warnings(lost: dict[str, dict[str, int]], cfg) -> list[str]:
+  """One warning line per capacity that overflowed in any scene of `lost` (lost_per_scene):
+  how many were lost, in which scenes, and the config key to raise (with its value)."""
+  lines = []
+  for name, (what, key) in CAPACITIES.items():
+    hit = {scene: c[name] for scene, c in lost.items() if c.get(name)}
+    if not hit:
+      continue
+    where = ', '.join(f'{scene} ({n})' for scene, n in list(hit.items())[:6])
+    more = f' and {len(hit) - 6} more' if len(hit) > 6 else ''
+    if key is None:
+      advice = 'the lowest-scored ones'
+    elif name.endswith('_export'):
+      section, field = key.split('.')
+      advice = f'the lowest-scored ones; lower --config.{key} (now {cfg[section][field]})'
+    else:
+      section, field = key.split('.')
+      advice = f'raise --config.{key} (now {cfg[section][field]})'
+    lines.append(f'warning: {sum(hit.values())} {what}, in {len(hit)} scene(s): {where}{more}; '
+                 f'{advice}')
+  return lines
 
 
 def network_share(cfg, variables, seqs, reps: int = 1) -> dict:
@@ -445,7 +512,7 @@ def _as_frame_output(dets: types.Detections) -> tracking.FrameOutput:
   return tracking.FrameOutput(
       id=zeros, score=dets.score, cls=dets.cls, location=dets.location, dim=dets.dim,
       rot_y=dets.rot_y, velocity=dets.velocity, attribute=dets.attribute, center=dets.center,
-      bbox=dets.bbox, age=zeros, valid=dets.valid)
+      bbox=dets.bbox, age=zeros, valid=dets.valid, lost=tracking.Lost.zeros())
 
 
 def save_detections(path, batches) -> None:
@@ -465,10 +532,12 @@ def load_detections(path) -> list[types.Detections]:
   return [types.Detections(**by_batch[b]) for b in sorted(by_batch)]
 
 
-def results_dicts(results, seqs, kinds=('tracking', 'detection')) -> dict[str, dict]:
+def results_dicts(results, seqs, kinds=('tracking', 'detection'), cut: dict | None = None
+                  ) -> dict[str, dict]:
   """{kind: the nuScenes results dict} of a tracked split (track_split's results), in memory:
   'tracking' the tracks, 'detection' every frame's detections; every sample of the split is
-  present (export.results_dict)."""
+  present (export.results_dict). cut, when given, gets {kind: {token: boxes beyond the 500 of
+  a sample}}."""
   all_tokens = dict.fromkeys(tok for s in seqs for tok in s.sample_tokens)
   per_kind = {k: [] for k in kinds}
   padded_tokens = lambda seq: seq.sample_tokens + [None] * (seq.frames.valid.shape[0]
@@ -488,13 +557,18 @@ def results_dicts(results, seqs, kinds=('tracking', 'detection')) -> dict[str, d
           per_kind[kind].append(export.sequence_boxes(
               sources[kind], seq.frames.cam_to_ego, seq.frames.ego_to_global,
               padded_tokens(seq), kind))
-  return {kind: export.results_dict(per_kind[kind], all_tokens, kind) for kind in kinds}
+  if cut is not None:
+    cut.update({kind: {} for kind in kinds})
+  return {kind: export.results_dict(per_kind[kind], all_tokens, kind,
+                                    cut=None if cut is None else cut[kind]) for kind in kinds}
 
 
-def write_results(results, seqs, out_dir, kinds=('tracking', 'detection')) -> None:
+def write_results(results, seqs, out_dir, kinds=('tracking', 'detection'),
+                  cut: dict | None = None) -> None:
   """Exports the tracked split: R/tracking_results.json (the tracks) and
-  R/detection_results.json (every frame's detections), every sample of the split present."""
-  for kind, content in results_dicts(results, seqs, kinds).items():
+  R/detection_results.json (every frame's detections), every sample of the split present;
+  cut: as results_dicts'."""
+  for kind, content in results_dicts(results, seqs, kinds, cut).items():
     export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json', content)
 
 
@@ -540,12 +614,17 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   seqs = [seq for groups, _, _ in results for group in groups for seq in group]
   t0 = time.perf_counter()
   out_dir.mkdir(parents=True, exist_ok=True)   # only now: a run that fails leaves nothing
-  write_results(results, seqs, out_dir)
+  cut = {}
+  write_results(results, seqs, out_dir, cut=cut)
   save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
+  lost = lost_per_scene(results, cut, radar=bool(checkpoint))   # only a network reads radar
+  lost_total = {name: sum(c[name] for c in lost.values()) for name in CAPACITIES}
   (out_dir / 'run.json').write_text(json.dumps(dict(
       config=cfg.to_dict(), checkpoint=checkpoint, detections=detections, noise=noise,
-      split=split, scenes_per_batch=scenes_per_batch, scenes=scenes.names), indent=1,
-      default=list) + '\n')
+      split=split, scenes_per_batch=scenes_per_batch, scenes=scenes.names, lost=lost_total,
+      lost_per_scene=lost), indent=1, default=list) + '\n')
+  for line in capacity_warnings(lost, cfg):
+    print(f'cftrack track: {line}', file=sys.stderr)
   io_s = load_s + time.perf_counter() - t0
   num_frames = sum(s.num_frames for s in seqs)
   per_frame = lambda sec: sec / max(num_frames, 1) * 1e3
@@ -555,7 +634,7 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
       compile_s=timing['compile_s'], track_ms_per_frame=per_frame(timing['track_s']),
       host_io_ms_per_frame=per_frame(io_s + timing['batch_host_s']),
       host_hidden_ms_per_frame=per_frame(timing['batch_host_hidden_s']),
-      device=str(jax.devices()[0]))
+      device=str(jax.devices()[0]), lost=lost_total, lost_per_scene=lost)
   if checkpoint:
     timing.update(network_share(cfg, detector_params, scenes.load(scenes.names[:1])[0]))
     timing['association_ms_per_frame'] = max(
@@ -578,7 +657,7 @@ def run(args: argparse.Namespace) -> int:
       raise
     print(f'cftrack track: error: {e}', file=sys.stderr)
     return 2
-  print(json.dumps(timing, indent=1))
+  print(json.dumps({k: v for k, v in timing.items() if k != 'lost_per_scene'}, indent=1))
   print(f'cftrack track: wrote {args.out}/tracking_results.json, detection_results.json, '
         'timing.json')
   return 0

@@ -240,3 +240,99 @@ def test_sample_without_annotations_and_scene_of_one_sample(broken_root, cfg, tm
   batch = next(pipeline.make_train_iterator(cfg1, tmp_path / 'out', split='all', shard_index=0,
                                             shard_count=1))
   assert batch.frame.image.shape[0] == 1 and not batch.boxes.mask.any()
+
+
+# ----------------------------------------------------------------------------- lost objects
+TINY = dict(max_pc=4, max_objs=2)
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory, synth_root, synth_nusc, cfg):
+  """The shared synthetic world converted with max_pc=4 and max_objs=2, and per (scene, frame)
+  the radar points and boxes the reader finds with limits nothing reaches."""
+  c = cfg.copy_and_resolve_references()
+  c.data.update(TINY)
+  out = tmp_path_factory.mktemp('tiny')
+  convert.convert(str(synth_root), 'v1.0-mini', out, (CAM,), c.data, progress=False,
+                  nusc=synth_nusc)
+  reader = R.Reader(synth_nusc, R.ReaderOptions.from_config(c.data, max_pc=10 ** 6,
+                                                             max_objs=10 ** 4))
+  found = {}
+  for seq in reader.sequences((CAM,)):
+    for i, token in enumerate(seq.sample_tokens):
+      radar, mask, _ = R.radar_in_camera(synth_nusc, synth_nusc.get('sample', token), CAM,
+                                         reader.opts)
+      boxes, stats = reader.read_boxes(token, CAM, seq.scene_name)
+      assert stats['truncated_boxes'] == 0 and not mask.all()   # the limits were not reached
+      found[seq.scene_name, i] = dict(radar_points=int(mask.sum()), boxes=int(boxes.mask.sum()))
+  return c, out, found
+
+
+def _lost(found, limits):
+  """What limits {radar_points: n, boxes: n} cut from counts {radar_points: n, boxes: n}."""
+  return {k: max(0, found[k] - limits[k]) for k in found}
+
+
+def test_cache_records_what_max_pc_and_max_objs_cut(tiny):
+  c, out, found = tiny
+  limits = dict(radar_points=TINY['max_pc'], boxes=TINY['max_objs'])
+  # Every frame has more points and boxes than that.
+  assert all(f['radar_points'] > TINY['max_pc'] and f['boxes'] > TINY['max_objs']
+             for f in found.values())
+  seen = 0
+  for seq in convert.read_index(out):
+    for i, frame in enumerate(seq['frames']):
+      rec = convert.load_record(pathlib.Path(seq['dir']) / frame['file'])
+      want = _lost(found[seq['scene_name'], i], limits)
+      assert {k: int(v) for k, v in pipeline.lost_counts(rec).items()} == want
+      assert rec['stats']['truncated_radar'] == want['radar_points']
+      assert rec['stats']['truncated_boxes'] == want['boxes']
+      kept = found[seq['scene_name'], i]
+      assert rec['radar_mask'].sum() == min(kept['radar_points'], TINY['max_pc'])
+      assert rec['boxes'].mask.sum() == min(kept['boxes'], TINY['max_objs'])
+      seen += 1
+  assert seen == len(found)
+
+
+def test_load_sequences_exposes_what_was_cut(tiny, synth_root):
+  c, out, found = tiny
+  limits = dict(radar_points=TINY['max_pc'], boxes=TINY['max_objs'])
+  longest = max(i for _, i in found) + 1
+  cached = pipeline.load_sequences(out, 'v1.0-mini', 'all', (CAM,), c, t_max=longest + 2)
+  direct = pipeline.load_sequences(synth_root, 'v1.0-mini', 'all', (CAM,), c,
+                                   t_max=longest + 2)
+  direct = {s.scene_name: s for s in direct}   # in table order, the cache's by name
+  assert sorted(direct) == sorted(s.scene_name for s in cached)
+  for seq in cached:
+    other = direct[seq.scene_name]
+    assert sorted(seq.lost) == ['boxes', 'radar_points']
+    for k, v in seq.lost.items():
+      assert v.shape == (longest + 2,) and v.dtype == np.int64, k
+      want = [_lost(found[seq.scene_name, i], limits)[k] for i in range(seq.num_frames)]
+      np.testing.assert_array_equal(v, want + [0] * (longest + 2 - seq.num_frames), err_msg=k)
+      np.testing.assert_array_equal(other.lost[k], v, err_msg=k)   # the dataroot's, the same
+  assert sum(s.lost['boxes'].sum() for s in cached) > 0
+
+
+def test_train_batches_count_what_was_cut(tiny, small_cfg_factory):
+  c, out, _ = tiny
+  seqs = pipeline.load_sequences(out, 'v1.0-mini', 'all', (CAM,), c)
+  lost = {pipeline.COUNT_PREFIX + k: v for k, v in seqs[0].lost.items()}
+  # In order (train=False): the first batch is frames 0 and 1 of the first sequence.
+  it = pipeline.make_train_iterator(c, out, split='all', shard_index=0, shard_count=1,
+                                    train=False, num_epochs=1)
+  assert it.counts() == {'lost_radar_points': 0, 'lost_boxes': 0}   # before the first batch
+  next(it)
+  assert it.counts() == {k: int(v[:2].sum()) for k, v in lost.items()}
+  assert it.counts()['lost_boxes'] > 0
+  # Clips of 3 frames from frames 0 and 1: frames 0-2 and 1-3.
+  it = pipeline.make_train_iterator(c, out, split='all', shard_index=0, shard_count=1,
+                                    train=False, num_epochs=1, clip_frames=3)
+  next(it)
+  assert it.counts() == {k: int(v[:3].sum() + v[1:4].sum()) for k, v in lost.items()}
+  # The default sizes of the small config hold every point and box of the synthetic world.
+  small = small_cfg_factory()
+  it = pipeline.make_train_iterator(small, small.cache_dir, split='all', shard_index=0,
+                                    shard_count=1)
+  next(it)
+  assert it.counts() == {'lost_radar_points': 0, 'lost_boxes': 0}

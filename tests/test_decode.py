@@ -331,3 +331,13 @@ def test_decode_modes_validity_and_batch(encode_fn):
     D.decode(outputs, frame, K, 'bogus')
   with pytest.raises(ValueError, match='lack the heads'):
     D.decode({'hm': outputs['hm']}, frame, K)
+
+
+def test_beyond_k_counts_the_peaks_top_k_leaves_out():
+  rng = np.random.default_rng(0)
+  logits = rng.normal(-3.0, 2.0, (8, 12, 3)).astype(np.float32)
+  heat = np.asarray(D.nms(jax.nn.sigmoid(jnp.asarray(logits))))
+  for k, thresh in ((4, 0.1), (50, 0.1), (10, 0.5)):
+    want = max(int((heat > thresh).sum()) - k, 0)
+    assert int(D.beyond_k(jnp.asarray(logits), k, thresh)) == want
+  assert int(D.beyond_k(jnp.asarray(logits), 4, 0.1)) > 0

@@ -19,6 +19,7 @@ and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for eve
 from __future__ import annotations
 
 import contextlib
+import json
 import io
 import types as pytypes
 
@@ -182,7 +183,9 @@ def test_detection_export_and_the_500_cap():
   out.valid[1] = False
   seq = export.sequence_boxes(out, np.tile(np.eye(4), (t, 1, 1)), np.tile(np.eye(4), (t, 1, 1)),
                               ['a', 'b'], kind='detection')
-  res = export.results_dict([seq], ['a', 'b', 'c'], kind='detection')
+  cut = {}
+  res = export.results_dict([seq], ['a', 'b', 'c'], kind='detection', cut=cut)
+  assert cut == {'a': m - 500}                                # counted, per sample
   assert len(res['results']['a']) == 500 and res['results']['b'] == res['results']['c'] == []
   scores = [b['detection_score'] for b in res['results']['a']]
   assert scores == sorted(scores, reverse=True) and scores[-1] >= np.sort(out.score[0])[-500]
@@ -207,3 +210,27 @@ def test_scene_batches_key_their_own_noise(tracked):
   later = track_lib.scene_batch(es.groups, True, n, first=n).extra.index
   assert not set(np.ravel(first)) & set(np.ravel(later))
   assert len(set(np.ravel(first))) == np.size(first)
+
+
+def test_a_full_track_pool_is_counted_and_reported(synth_root, synth_nusc, tmp_path, capsys):
+  """`cftrack track` with too few slots says so: run.json and timing.json count the lost and
+  evicted tracks per scene, and one warning line names the scenes and the key to raise."""
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(synth_root), 'v1.0-mini'
+  cfg.cache_dir = str(tmp_path / 'cache')
+  cfg.track.num_slots, cfg.track.max_age = 2, 3
+  track_lib.track(cfg, tmp_path / 'out', detections='gt', split=SPLIT, nusc=synth_nusc)
+  run = json.loads((tmp_path / 'out' / 'run.json').read_text())
+  timing = json.loads((tmp_path / 'out' / 'timing.json').read_text())
+  assert run['lost'] == timing['lost'] and run['lost_per_scene'] == timing['lost_per_scene']
+  assert set(run['lost_per_scene']) == set(run['scenes'])
+  births = {s: c['births'] for s, c in run['lost_per_scene'].items()}
+  assert run['lost']['births'] == sum(births.values()) > 0 and run['lost']['evicted'] > 0
+  err = capsys.readouterr().err
+  lines = [line for line in err.splitlines() if 'track slot' in line]
+  assert len(lines) == 1 and 'raise --config.track.num_slots (now 2)' in lines[0]
+  assert all(f'{s} ({n})' in lines[0] for s, n in births.items() if n)
+  # At most two tracks are reported per frame: the boxes the pool could not hold are missing.
+  per_sample = [len(v) for v in json.loads(
+      (tmp_path / 'out' / 'tracking_results.json').read_text())['results'].values()]
+  assert max(per_sample) <= 2

@@ -205,7 +205,8 @@ def test_network_overfits_one_image_and_decodes_it(synth_nusc, sample):
     curve.append(float(value))
   assert curve[-1] < 0.15 * curve[0], (curve[0], curve[-1])
   detect = jax.jit(inference.make_detect_fn(cfg))
-  dets = detect({'params': params, 'batch_stats': stats}, frame, pre_hm, frame.pre_image, None)
+  dets, _ = detect({'params': params, 'batch_stats': stats}, frame, pre_hm, frame.pre_image,
+                   None)
   objects = isolated_peaks(t)
   pairs = matches(dets, boxes, objects, min_score=0.3, max_px=30.0)
   assert len(pairs) >= 0.8 * objects.sum(), (len(pairs), objects.sum())

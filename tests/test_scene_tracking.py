@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 import pathlib
 
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from configs import paper_nuscenes
 from configs import synthetic_small
 from cftrack_jax import file_detections
 from cftrack_jax import geometry
@@ -35,6 +37,7 @@ from cftrack_jax.data import synth
 from eval import evaluate
 from eval.bench import track as bench_track
 from eval import track as track_lib
+from tests.conftest import CAMERAS6
 
 FULL_WH = (1600, 900)
 INPUT_HW = (64, 112)
@@ -245,15 +248,13 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
 
 
 # ----------------------------------------------------------------------------- six cameras
-CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
-            'CAM_FRONT_LEFT')
 REAL6_DEFAULT = pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures' / (
     'nuscenes_real_6cam')
 
 
-def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy'):
+def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
-  against the devkit's whole (unrestricted) ground truth."""
+  against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
   cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
@@ -265,6 +266,7 @@ def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy'):
   # track coasts max_age samples at most: here longer than any such gap.
   cfg.track.max_age = 50
   cfg.track.matcher = matcher
+  cfg.track.update(track)
   track_lib.track(cfg, out, detections='gt', split='mini_val')
   return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
 
@@ -295,6 +297,28 @@ def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
                              cameras=CAMERAS6)
   m = _gt_scene_mode(root, tmp_path_factory.mktemp('synth6_out'), tmp_path_factory)
   assert m['amota'] > 0.93 and m['ids'] <= 1
+
+
+def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_factory, capsys):
+  """The dense world (over 128 evaluated objects in its scene, over 100 in each sample) tracked
+  noise-free in scene mode with configs/paper_nuscenes.py's pool: nothing lost, AMOTA >= 0.99.
+  The paper config's old pool of 128 slots for all six cameras loses births there, which
+  run.json counts and one warning line reports."""
+  paper = paper_nuscenes.track_config()
+  out = tmp_path_factory.mktemp('dense_paper')
+  m = _gt_scene_mode(dense_root, out, tmp_path_factory, num_slots=paper.num_slots,
+                     max_age=paper.max_age)
+  lost = json.loads((out / 'run.json').read_text())['lost']
+  assert not any(lost.values()), lost
+  assert m['amota'] >= 0.99, m
+  capsys.readouterr()
+  out = tmp_path_factory.mktemp('dense_128')
+  m = _gt_scene_mode(dense_root, out, tmp_path_factory, num_slots=128, max_age=paper.max_age)
+  lost = json.loads((out / 'run.json').read_text())['lost']
+  assert lost['births'] > 0 and m['amota'] < 0.99
+  warning = [line for line in capsys.readouterr().err.splitlines() if 'track slot' in line]
+  assert len(warning) == 1 and f"{lost['births']} detections" in warning[0]
+  assert 'raise --config.track.num_slots (now 128)' in warning[0]
 
 
 def test_network_in_scene_mode(small_cfg_factory, tmp_path):

@@ -27,7 +27,7 @@ from pyquaternion import Quaternion
 
 from cftrack_jax.data import synth, synth_radar, synth_render, synth_world
 from cftrack_jax.cli import main as cli_main
-from tests.conftest import ROOT, SYNTH_KW
+from tests.conftest import CAMERAS6, ROOT, SYNTH_KW
 
 ALL_STATES = dict(invalid_states=list(range(18)), dynprop_states=list(range(8)),
                   ambig_states=list(range(5)))  # RadarPointCloud.from_file keeps every point
@@ -394,3 +394,25 @@ def test_demo_preset_is_nearer_sparser_with_a_radar_that_sees_more(tmp_path):
   table = pathlib.Path('v1.0-mini') / 'sample_annotation.json'
   assert (tmp_path / 'cli' / table).read_bytes() == (tmp_path / 'api' / table).read_bytes()
   assert (tmp_path / 'def' / table).read_bytes() != (tmp_path / 'api' / table).read_bytes()
+
+
+def test_dense_preset_fills_a_360_degree_pool(dense_root):
+  """`preset='dense'`: a crowded street whose one scene of four samples holds more evaluated
+  objects (num_lidar_pts + num_radar_pts > 0) across six cameras than the paper config's old
+  128-slot pool, over 100 in one sample; the other presets do not depend on it."""
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  nusc = NuScenes('v1.0-mini', str(dense_root), verbose=False)
+  per_sample, per_scene = {}, {}
+  for a in nusc.sample_annotation:
+    if a['num_lidar_pts'] + a['num_radar_pts'] > 0:
+      scene = nusc.get('sample', a['sample_token'])['scene_token']
+      per_sample[a['sample_token']] = per_sample.get(a['sample_token'], 0) + 1
+      per_scene.setdefault(scene, set()).add(a['instance_token'])
+  assert min(per_sample.values()) > 100
+  assert all(len(v) > 128 for v in per_scene.values())
+  assert {nusc.get('sensor', c['sensor_token'])['channel'] for c in nusc.calibrated_sensor
+          if c['camera_intrinsic']} == set(CAMERAS6)
+  for i in range(2):   # at the same seed: far more agents than the default street
+    dense, default = (synth_world.build_world(i, 4, 0, p) for p in ('dense', 'default'))
+    assert dense.num_agents > 2 * default.num_agents
+    assert set(dense.cls.tolist()) == set(range(len(synth_world.CLASS_NAMES)))

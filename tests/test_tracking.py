@@ -266,3 +266,99 @@ def test_gt_detections_noise_semantics():
                  None, extra)
   assert int(np.asarray(gone.valid).sum()) == 4                       # only the false boxes
   assert np.all(np.asarray(gone.score)[np.asarray(gone.valid)] < 0.9)
+
+
+# ----------------------------------------------------------------------------- a full pool
+def _dets(centers_scores, k=5, wh=40.0):
+  """Detections of class 0 at the given (centre, score)s, in descending score order."""
+  one = [_one_det(c, s, wh=wh, k=1) for c, s in sorted(centers_scores, key=lambda x: -x[1])]
+  pad = _one_det((0, 0), 0.0, k=k - len(one))
+  pad = pad.replace(valid=np.zeros(k - len(one), bool))
+  return jax.tree.map(lambda *a: np.concatenate(a), *one, pad)
+
+
+A, B, C, D, E, F = ((200 + 200 * i, 450) for i in range(6))
+
+
+def test_births_take_the_longest_unseen_coasting_slot_and_are_counted():
+  cfg = HAND_CFG.replace(num_slots=3, max_age=10, propagate=False)
+  s = tracking.init_state(3, HW)
+  ids_at = lambda s, *where: [int(np.asarray(s.id)[np.argmin(np.abs(np.asarray(s.center)[:, 0]
+                                                                    - w[0]))]) for w in where]
+  lost = lambda out: (int(out.lost.births), int(out.lost.evicted))
+  s, out = _update(s, _dets([(A, 0.9), (B, 0.8), (C, 0.7)]), _frame(0.0), cfg)
+  assert sorted(np.asarray(s.id).tolist()) == [1, 2, 3] and lost(out) == (0, 0)
+  # B and C coast, unseen as long: the new D takes the slot of the lower-scored C.
+  s, out = _update(s, _dets([(A, 0.9)]), _frame(0.5), cfg)
+  s, out = _update(s, _dets([(A, 0.9), (D, 0.95)]), _frame(1.0), cfg)
+  assert lost(out) == (0, 1)
+  assert ids_at(s, A, B, D) == [1, 2, 4] and 3 not in np.asarray(s.id).tolist()
+  assert np.asarray(out.id)[np.asarray(out.valid)].tolist().count(4) == 1   # D is reported
+  # E takes B's slot (unseen 3 frames) and never the matched A's or D's.
+  s, out = _update(s, _dets([(A, 0.9), (D, 0.95), (E, 0.85)]), _frame(1.5), cfg)
+  assert lost(out) == (0, 1) and ids_at(s, A, D, E) == [1, 4, 5]
+  # Every slot matched: F finds none and is counted; nothing is evicted.
+  s, out = _update(s, _dets([(A, 0.9), (D, 0.95), (E, 0.85), (F, 0.99)]), _frame(2.0), cfg)
+  assert lost(out) == (1, 0) and sorted(np.asarray(s.id).tolist()) == [1, 4, 5]
+  assert int(s.next_id) == 6
+  # A padding frame counts nothing.
+  _, out = _update(s, _dets([(F, 0.99)]), _frame(2.5, valid=False), cfg)
+  assert lost(out) == (0, 0)
+
+
+def test_a_pool_with_room_evicts_nothing():
+  """The scan on the moving objects with a pool larger than they need: no count, and the
+  outputs equal those of a pool twice as large (the free slots are filled in the same order)."""
+  scene = scene_of(5)
+  _, out = tracking.track_scene_jit(gt_detections.detect, NOISY, scene, CFG)
+  _, big = tracking.track_scene_jit(gt_detections.detect, NOISY, scene,
+                                    CFG.replace(num_slots=2 * M))
+  assert not np.asarray(out.lost.births).any() and not np.asarray(out.lost.evicted).any()
+  for name in ('id', 'score', 'location'):
+    a, b = np.asarray(getattr(out, name)), np.asarray(getattr(big, name))[:, :M]
+    valid = np.asarray(out.valid)
+    np.testing.assert_array_equal(a[valid], b[valid])
+  assert not np.asarray(big.valid)[:, M:].any()
+
+
+def test_noise_false_boxes_get_the_slots_they_need():
+  assert gt_detections.Noise.parse('fp=1').num_fp_slots == gt_detections.MIN_FP_SLOTS
+  assert gt_detections.Noise.parse('fp=500').num_fp_slots == 1000
+  scene = scene_of(11)
+  frame, extra = jax.tree.map(lambda x: x[3], (scene.frames, scene.extra))
+  many = _detect(gt_detections.Noise.parse('fp=40,drop=1'), frame, None, None, extra)
+  assert 20 < int(np.asarray(many.valid).sum()) < 60          # ~Binomial(80, 1/2), not 8
+  with pytest.raises(ValueError, match='do not fit 8'):
+    gt_detections.Noise.create(fp=9.0, num_fp_slots=8)
+  for bad in ('center_px=nan', 'depth_m=inf', 'fp=nan', 'seed=nan', 'seed=1.5'):
+    with pytest.raises(ValueError, match=bad.split('=')[0]):
+      gt_detections.Noise.parse(bad)
+
+
+def _overflowing(noise, frame, pre_hm, pre_image, extra):
+  """gt_detections.detect, saying that 3 more detections did not fit its K slots."""
+  return gt_detections.detect(noise, frame, pre_hm, pre_image, extra), jnp.int32(3)
+
+
+def test_a_detectors_overflow_is_counted_on_every_real_frame():
+  padded = scene_of(5, num_frames=T, n_frames=T - 3)    # 3 padding frames at the end
+  _, out = tracking.track_scene_jit(_overflowing, NOISY, padded, CFG)
+  np.testing.assert_array_equal(np.asarray(out.lost.detections), [3] * (T - 3) + [0] * 3)
+  # The rest is the plain detector's tracking.
+  _, plain = tracking.track_scene_jit(gt_detections.detect, NOISY, padded, CFG)
+  assert tree_equal(out.replace(lost=plain.lost), plain)
+
+
+def test_capacity_warnings_name_the_scenes_and_the_key():
+  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from eval import track as track_lib  # pylint: disable=g-import-not-at-top
+  lost = {'scene-1': dict.fromkeys(track_lib.CAPACITIES, 0),
+          'scene-2': dict.fromkeys(track_lib.CAPACITIES, 0)}
+  assert not track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  lost['scene-1']['detections'], lost['scene-2']['detections'] = 4, 7
+  lost['scene-2']['radar_points'] = 12
+  lines = track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  assert len(lines) == 2
+  assert lines[0].startswith('warning: 11 detections') and 'scene-1 (4), scene-2 (7)' in lines[0]
+  assert 'raise --config.decode.K (now 32)' in lines[0]
+  assert lines[1].startswith('warning: 12 radar points') and 'data.max_pc (now 256)' in lines[1]

@@ -7,6 +7,7 @@ module fixture and run while the in-process baseline trains.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -295,3 +296,79 @@ def test_a_failing_loss_curve_does_not_stop_training(tmp_path, monkeypatch, caps
   assert 'loss_curve.png not redrawn (RecursionError' in capsys.readouterr().err
   assert [r['step'] for r in map(json.loads, (tmp_path / 'metrics.jsonl').read_text()
                                  .splitlines())] == [1, 2]
+
+
+# ----------------------------------------------------------------------------- data counts
+class _CountingIterator(toy_task.ToyIterator):
+  """The toy batches, with counts(): 'lost_things' = the batch number from batch `first` on."""
+
+  first = 3
+
+  def counts(self) -> dict:
+    return {'lost_things': self.index if self.index >= self.first else 0}
+
+
+_THINGS = 'things beyond cfg.toy.max_things=1, not trained on: raise cfg.toy.max_things'
+
+
+def _counting_task(cfg, first: int):
+  counting = type('Counting', (_CountingIterator,), {'first': first})
+  return dataclasses.replace(toy_task.make_task(cfg), make_train_iter=counting,
+                             counts={'lost_things': _THINGS})
+
+
+def test_data_counts_are_logged_and_warned_about(tmp_path, capsys):
+  cfg = _config('total_steps=6', 'train.eval_every=0')
+  trainer.train(cfg, tmp_path / 'lost', _counting_task(cfg, first=3))
+  records = metrics.read_jsonl(tmp_path / 'lost' / 'metrics.jsonl')['train']
+  # Per log interval (2 steps), the sum of its steps' counts.
+  assert {s: r['lost_things'] for s, r in records.items()} == {2: 0, 4: 3 + 4, 6: 5 + 6}
+  err = capsys.readouterr().err
+  assert err.count('[train] warning:') == 2, err
+  assert f'[train] warning: 7 lost_things in steps 3-4: {_THINGS}' in err
+  assert f'[train] warning: in steps 1-6: 18 lost_things ({_THINGS})' in err
+  # Nothing lost: 0 logged, no warning.
+  trainer.train(cfg, tmp_path / 'none', _counting_task(cfg, first=100))
+  records = metrics.read_jsonl(tmp_path / 'none' / 'metrics.jsonl')['train']
+  assert {s: r['lost_things'] for s, r in records.items()} == {2: 0, 4: 0, 6: 0}
+  assert '[train] warning' not in capsys.readouterr().err
+  # A task that declares counts its iterator cannot give.
+  task = dataclasses.replace(toy_task.make_task(cfg), counts={'lost_things': _THINGS})
+  with pytest.raises(trainer.TrainError, match=r"counts \['lost_things'\].*no counts\(\)"):
+    trainer.train(cfg, tmp_path / 'bad', task)
+
+
+def _cftrack_run(cfg, workdir):
+  """Two CFTrack steps of batch 2 (logged each), no validation; (train records, stderr)."""
+  from train import cftrack_task  # pylint: disable=g-import-not-at-top
+  cfg.batch_size, cfg.total_steps = 2, 2
+  cfg.train.log_every, cfg.train.checkpoint_every, cfg.train.eval_every = 1, 100, 0
+  task = dataclasses.replace(cftrack_task.make_task(cfg), eval_fn=None, make_val_batches=None)
+  trainer.train(cfg, workdir, task)
+  return metrics.read_jsonl(pathlib.Path(workdir) / 'metrics.jsonl')['train']
+
+
+def test_cftrack_training_counts_boxes_beyond_max_objs(small_cfg_factory, tmp_path, capsys):
+  cfg = small_cfg_factory()
+  cfg.data.max_objs = 2                     # the synthetic world has ~20 boxes per frame
+  cfg.cache_dir = str(tmp_path / 'cache')   # converted for this max_objs by the task
+  records = _cftrack_run(cfg, tmp_path / 'tiny')
+  assert sorted(records) == [1, 2]
+  assert all(r['lost_boxes'] > 0 and r['lost_radar_points'] == 0 for r in records.values())
+  err = capsys.readouterr().err
+  total = sum(r['lost_boxes'] for r in records.values())
+  assert (f'lost_boxes in step 1: ground-truth boxes beyond cfg.data.max_objs=2 per image, '
+          'not trained on: raise cfg.data.max_objs' in err), err
+  assert f'[train] warning: in steps 1-2: {total} lost_boxes (' in err
+  assert 'max_pc' not in err                # 0 radar points lost: logged, not warned about
+
+
+@pytest.mark.slow
+def test_cftrack_training_with_the_default_sizes_loses_nothing(small_cfg_factory, tmp_path,
+                                                               capsys):
+  """The small config's max_objs (32) and max_pc (256) hold every box and point of the
+  synthetic world (one more compile of the CFTrack step than the test above: slow)."""
+  records = _cftrack_run(small_cfg_factory(), tmp_path / 'default')
+  assert sorted(records) == [1, 2]
+  assert all(r['lost_boxes'] == 0 and r['lost_radar_points'] == 0 for r in records.values())
+  assert '[train] warning' not in capsys.readouterr().err

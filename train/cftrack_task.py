@@ -12,6 +12,10 @@ term is the clip loss through the soft tracker over each clip (association_loss.
 instead of the frame-pair loss. cfg.loss.remat = True runs the network in training one frame
 of the clips at a time, each under jax.checkpoint (`per_frame`): the backward pass holds one
 frame's activations (B images) instead of all B*T frames', for one more forward pass.
+
+What the data's fixed sizes cut is counted on the host, per batch (`lost_notes`, Task.counts):
+'lost_radar_points' beyond cfg.data.max_pc and 'lost_boxes' beyond cfg.data.max_objs, logged in
+metrics.jsonl per log interval and warned about when not 0 (train/trainer.py, 'Counts').
 """
 
 from __future__ import annotations
@@ -110,6 +114,23 @@ def with_association_params(config, params: dict) -> dict:
       'log_weights': association_loss.init_params(config.track)}}
 
 
+# What each lost count of the pipeline (pipeline.LOST) means for training.
+_LOST_WHAT = {
+    'radar_points': 'radar points beyond cfg.data.{key}={value} per frame (the farthest), not '
+                    'in the pillar map',
+    'boxes': 'ground-truth boxes beyond cfg.data.{key}={value} per image, not trained on'}
+
+
+def lost_notes(data_cfg) -> dict[str, str]:
+  """Task.counts of the CFTrack pipeline: {'lost_radar_points' | 'lost_boxes': what it counts
+  and the cfg.data key to raise} (pipeline.TrainIterator.counts)."""
+  out = {}
+  for name, (_, key) in pipeline.LOST.items():
+    what = _LOST_WHAT[name].format(key=key, value=data_cfg[key])
+    out[pipeline.COUNT_PREFIX + name] = f'{what}: raise cfg.data.{key}'
+  return out
+
+
 def make_task(config) -> trainer.Task:
   """The Task that `cftrack train` runs for a CFTrack config."""
 
@@ -151,7 +172,7 @@ def make_task(config) -> trainer.Task:
     steps_per_epoch = sum(len(s['frames']) for s in seqs) // config.batch_size
   return trainer.Task(init=init, loss_fn=loss_fn, eval_fn=eval_fn,
                       make_train_iter=make_train_iter, make_val_batches=make_val_batches,
-                      steps_per_epoch=steps_per_epoch)
+                      steps_per_epoch=steps_per_epoch, counts=lost_notes(config.data))
 
 
 def main(argv, debug: bool = False) -> int:

@@ -27,6 +27,11 @@ The Task interface
       function of (seed, shard, state) so a resumed run sees the same batches.
   make_val_batches(cfg) -> list of per-host batches (None = no validation).
   steps_per_epoch: examples per epoch / batch_size; needed only when config.total_steps = 0.
+  counts: {name: what it counts and the config key to change} of the host-side counts the
+      train iterator reports (default none), e.g. 'lost_boxes': 'ground-truth boxes beyond
+      cfg.data.max_objs=32, not trained on: raise cfg.data.max_objs'. The iterator then has
+      `counts() -> dict[str, int]`: those counts in the batch it returned last (names it leaves
+      out count 0). They never enter jit.
 
 A batch is a pytree of NumPy arrays with the example axis first (a dict, or any pytree such as
 cftrack_jax.types.Batch); a dict may carry host-side 'sample_tokens' (one string per example)
@@ -40,6 +45,12 @@ with the state's buffers donated, the state replicated and the batch split over 
 mesh (train/sharding.py). Its metrics (terms, 'loss', 'grad_norm', 'lr', 'finite') stay on the
 device; the host pulls them once per `train.log_every` steps (and before any checkpoint or
 validation), so the loop never waits on the device otherwise.
+
+Counts: whatever the data had to leave out (objects beyond a fixed size, Task.counts) is
+summed over all hosts and logged per log interval in metrics.jsonl under its name (the sum over
+the interval's steps); the first interval where one is not 0 prints a warning with its
+explanation, and the end of the run prints the totals of the run (since its start or resume)
+of those that were not 0.
 
 Non-finite guard: the step computes `finite = isfinite(loss) & isfinite(|grad|)` in-graph and
 applies the update only when it holds, so a bad step never touches the state. At the next host
@@ -80,6 +91,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 
 from train import checkpoint as ckpt_lib
 from train import config_util
@@ -111,6 +123,7 @@ class Task:
   eval_fn: Callable[[Any, Any, Any], dict[str, jax.Array]] | None = None
   make_val_batches: Callable[[ml_collections.ConfigDict], list[Any]] | None = None
   steps_per_epoch: int | None = None
+  counts: Mapping[str, str] = dataclasses.field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------------------------ batches
@@ -280,9 +293,66 @@ class _Pending:
     self.items.append((step, metrics, tokens))
 
 
+class _Counts:
+  """The train iterator's counts (Task.counts): per step on the host, summed per log interval
+  over all hosts, warned about when not 0 (module docstring, 'Counts')."""
+
+  def __init__(self, notes: Mapping[str, str], data):
+    self.names, self.notes = list(notes), dict(notes)
+    self._read = getattr(data, 'counts', None)
+    if self.names and not callable(self._read):
+      raise TrainError(f'the task reports the counts {self.names} (Task.counts), but its train '
+                       f'iterator {type(data).__name__} has no counts() method')
+    self.interval = np.zeros(len(self.names), np.int64)
+    self.total = np.zeros(len(self.names), np.int64)
+    self.steps: tuple[int, int] | None = None   # (first, last) step counted in `total`
+    self.warned: set[str] = set()
+
+  def add(self, step: int, tokens: list[str] | None) -> None:
+    """Adds the counts of the batch of `step` (the one the iterator returned last)."""
+    if not self.names:
+      return
+    got = dict(self._read())
+    unknown = sorted(set(got) - set(self.names))
+    if unknown:
+      raise DataError(f'the train iterator counted {unknown} at {_describe(step, tokens)}, '
+                      f'which the task does not declare (Task.counts: {self.names})')
+    self.interval += np.array([int(got.get(n, 0)) for n in self.names], np.int64)
+    self.steps = (step if self.steps is None else self.steps[0], step)
+
+  def flush(self, reporter, first: int, last: int) -> dict[str, int]:
+    """The interval's sums over all hosts (a gather when there are several; every host
+    flushes at the same steps); warns the first time one is not 0."""
+    if not self.names:
+      return {}
+    sums = self.interval
+    if jax.process_count() > 1:
+      gathered = multihost_utils.process_allgather(sums.astype(np.int32))  # [hosts, n]
+      sums = np.asarray(gathered).astype(np.int64).sum(0)
+    self.interval = np.zeros_like(self.interval)
+    self.total += sums
+    out = {n: int(v) for n, v in zip(self.names, sums)}
+    for n, v in out.items():
+      if v and n not in self.warned:
+        self.warned.add(n)
+        where = f'step {last}' if first == last else f'steps {first}-{last}'
+        reporter.message(f'[train] warning: {v} {n} in {where}: {self.notes[n]} (logged per '
+                         'interval in metrics.jsonl)')
+    return out
+
+  def summary(self, reporter) -> None:
+    """At the end of a run: one warning line with the totals that are not 0."""
+    lost = [(n, int(v)) for n, v in zip(self.names, self.total) if v]
+    if lost and self.steps is not None:
+      first, last = self.steps
+      reporter.message(f'[train] warning: in steps {first}-{last}: ' + '; '.join(
+          f'{v} {n} ({self.notes[n]})' for n, v in lost))
+
+
 def _flush(pending: _Pending, policy: str, global_batch: int, reporter, term_names,
-           last_saved: int | None) -> None:
-  """One host sync: checks each step's finite flag, logs the interval's mean metrics."""
+           last_saved: int | None, counts: _Counts | None = None) -> None:
+  """One host sync: checks each step's finite flag, logs the interval's mean metrics (and the
+  interval's sums of the data's counts)."""
   if not pending.items:
     return
   host = jax.device_get([m for _, m, _ in pending.items])
@@ -307,6 +377,8 @@ def _flush(pending: _Pending, policy: str, global_batch: int, reporter, term_nam
   mean['lr'] = float(host[-1]['lr'])
   mean['skipped'] = int(host[-1]['skipped'])
   mean['examples_per_s'] = global_batch * len(host) / max(elapsed, 1e-9)
+  if counts is not None:
+    mean.update(counts.flush(reporter, pending.items[0][0], pending.items[-1][0]))
   reporter.write('train', pending.items[-1][0], mean)
   pending.items.clear()
   pending.t0 = time.perf_counter()
@@ -391,6 +463,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
     val_batches = val_batches[:sharding.all_hosts_min(len(val_batches))]
     term_names: list[str] = []
     pending = _Pending()
+    counts = _Counts(task.counts, data)
     for step in range(start + 1, total_steps + 1):
       try:
         batch = next(data)
@@ -402,6 +475,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
                         f'{type(e).__name__}: {e}') from e
       arrays, tokens = split_tokens(batch)
       check_batch(arrays, expected, step, tokens)
+      counts.add(step, tokens)
       try:
         state, m = progs.train_step(state, sharding.shard_batch(arrays, mesh))
       except Exception as e:  # XLA's runtime errors carry no finer type for OOM
@@ -422,7 +496,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
       do_ckpt = step % tcfg.checkpoint_every == 0 or last
       do_eval = bool(val_batches) and (last or (tcfg.eval_every and step % tcfg.eval_every == 0))
       if step % tcfg.log_every == 0 or do_ckpt or do_eval:
-        _flush(pending, tcfg.nan_policy, config.batch_size, reporter, term_names, last_saved)
+        _flush(pending, tcfg.nan_policy, config.batch_size, reporter, term_names, last_saved,
+               counts)
       if do_eval:
         val = _evaluate(progs.eval_step, state, val_batches, mesh)
         reporter.write('val', step, val)
@@ -435,6 +510,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path,
         reporter.message(f'stopped at step {step} of {total_steps}: train.max_minutes='
                          f'{tcfg.max_minutes} reached (rerun to continue from this checkpoint)')
         break
+    counts.summary(reporter)
     ckpt.wait()
   finally:
     ckpt.close()

@@ -9,8 +9,14 @@ Layout (one small file per (sample, camera), never one giant JSON):
 Each .npz is written to a temporary name and `os.replace`d into place, so a killed run loses only
 the sample in flight, and a second run skips every finished file. The index of a sequence is the
 pipeline's proof that the sequence is complete. meta.json records CACHE_FORMAT, the layout of the
-files (format 2 added the boxes' `num_pts`): a cache of another format is refused by the readers
-and converted afresh by `convert`.
+files: a cache of another format is refused by the readers and converted afresh by `convert`.
+
+Format history:
+  1  the first layout. Each sample's `meta` member holds the reader's `stats`, among them what
+     the fixed sizes cut from the sample: `truncated_radar` (radar points beyond
+     cfg.data.max_pc, the farthest) and `truncated_boxes` (ground-truth boxes beyond
+     cfg.data.max_objs, after the occlusion filter); pipeline.lost_counts reads them.
+  2  adds the boxes' `num_pts` (lidar + radar points of each annotation).
 
   cftrack convert --dataroot D --version v1.0-mini --out CACHE --cameras CAM_FRONT \
       --config configs/synthetic_small.py
@@ -113,7 +119,8 @@ def from_arrays(arrays: dict) -> dict:
 
   Keys: image [B] uint8 (encoded), calib, cam_to_ego, ego_to_global, radar, radar_mask,
   boxes (types.Boxes, NumPy), and image_size, timestamp, sample_token, scene_name, camera,
-  frame_index, stats.
+  frame_index, stats (the reader's counts, SampleRecord.stats: e.g. truncated_radar and
+  truncated_boxes, what max_pc and max_objs could not hold).
   """
   out = {k: v for k, v in arrays.items() if k not in ('boxes', 'meta')}
   boxes = arrays['boxes']

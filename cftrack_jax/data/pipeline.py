@@ -24,6 +24,15 @@ both maps having the same centre and scale). Without a pre-image disturbance thi
 
 Evaluation (`load_sequences`): whole (scene, camera) sequences, test-time affine (c = image centre,
 s = max(W, H)), pre_image = the previous frame (the frame itself first), stacked and padded to T.
+
+What the fixed sizes cut (`LOST`): the reader keeps at most cfg.data.max_pc radar points (the
+nearest) and cfg.data.max_objs ground-truth boxes per frame, and every cache file records how
+many it dropped (convert's format history). Those per-frame counts travel with the data, never
+into jit: `SequenceData.lost` [T] per sequence, and `TrainIterator.counts()` per training batch,
+which the trainer sums into metrics.jsonl and warns about (train/cftrack_task.py). The target
+builder (data/targets.py) has no limit of its own: each of the O = max_objs boxes of a frame has
+its own target slot; a box that an augmentation moves off the output map is masked there, by
+design, not for want of room.
 """
 
 from __future__ import annotations
@@ -72,6 +81,25 @@ def cached_sequences(cache_dir, split: str | None, cameras: Sequence[str], data_
           and (scenes is None or s['scene_name'] in scenes)]
 
 
+# ----------------------------------------------------------------------------- lost objects
+# What the fixed sizes could not hold, per frame: key -> (the reader's count recorded in every
+# cache file, nuscenes_reader.SampleRecord.stats; the cfg.data key of the size).
+LOST = {'radar_points': ('truncated_radar', 'max_pc'), 'boxes': ('truncated_boxes', 'max_objs')}
+# The train iterator's counts are named COUNT_PREFIX + a LOST key ('lost_boxes', ...).
+COUNT_PREFIX = 'lost_'
+
+
+def lost_counts(rec: dict) -> dict[str, np.int64]:
+  """{LOST key: [] int64} of one record (convert.load_record): the radar points beyond
+  cfg.data.max_pc and the ground-truth boxes beyond cfg.data.max_objs that the reader dropped."""
+  stats = rec.get('stats') or {}
+  missing = [stat for stat, _ in LOST.values() if stat not in stats]
+  if missing:
+    raise DataError(str(rec.get('sample_token', '<record>')), 'stats',
+                    f'the record has no {missing} count (its stats: {sorted(stats)})')
+  return {k: np.int64(stats[stat]) for k, (stat, _) in LOST.items()}
+
+
 # ----------------------------------------------------------------------------- one example
 @dataclasses.dataclass(frozen=True)
 class Geometry:
@@ -100,12 +128,15 @@ def _as3x3(mat: np.ndarray) -> np.ndarray:
 
 def build_example(cur: dict, pre: dict, t0: int, geo: Geometry, rng: np.random.Generator | None,
                   aug=None) -> dict:
-  """One Batch as a nested dict of NumPy arrays (types.Batch field names).
+  """One Batch as a nested dict of NumPy arrays (types.Batch field names), plus 'lost'.
 
   Args:
     cur, pre: records from convert.load_record (this frame and the previous one).
     t0: the first timestamp of the (scene, camera) sequence (microseconds); geo: sizes.
     rng: the example's generator, None = test time (no augmentation); aug: cfg.data.aug.
+  Returns:
+    frame, boxes, pre_boxes, aug_scale, pre_dt (to_batch's input), and lost: lost_counts(cur),
+    host-side counts that are no Batch field (to_batch leaves them out).
   """
   w, h = (int(v) for v in cur['image_size'])
   boxes, pre_boxes, radar = cur['boxes'], pre['boxes'], cur['radar']
@@ -144,7 +175,8 @@ def build_example(cur: dict, pre: dict, t0: int, geo: Geometry, rng: np.random.G
       timestamp=np.float32((int(cur['timestamp']) - t0) * 1e-6), valid=np.bool_(True))
   return dict(frame=frame, boxes=_boxes_dict(boxes), pre_boxes=_boxes_dict(pre_boxes),
               aug_scale=np.float32(aug_s),
-              pre_dt=np.float32((int(cur['timestamp']) - int(pre['timestamp'])) * 1e-6))
+              pre_dt=np.float32((int(cur['timestamp']) - int(pre['timestamp'])) * 1e-6),
+              lost=lost_counts(cur))
 
 
 def _decoder(rec: dict):
@@ -156,7 +188,8 @@ def _boxes_dict(boxes: types.Boxes) -> dict:
 
 
 def to_batch(tree: dict) -> types.Batch:
-  """Nested dict (as build_example, any leading dims) -> types.Batch of NumPy arrays."""
+  """Nested dict (as build_example, any leading dims) -> types.Batch of NumPy arrays ('lost'
+  and any other key that is no Batch field are left out)."""
   return types.Batch(frame=types.Frame(**tree['frame']), boxes=types.Boxes(**tree['boxes']),
                      pre_boxes=types.Boxes(**tree['pre_boxes']), aug_scale=tree['aug_scale'],
                      pre_dt=tree.get('pre_dt'))
@@ -241,18 +274,29 @@ def _stack_trees(trees: list[dict]) -> dict:
 
 
 class TrainIterator:
-  """Yields types.Batch (NumPy, leading dim = per-host batch); get_state / set_state resume."""
+  """Yields types.Batch (NumPy, leading dim = per-host batch); get_state / set_state resume;
+  counts() says what the fixed sizes cut from the frames of the batch last returned."""
 
   def __init__(self, loader: grain.DataLoader, num_examples: int):
     self._loader = loader
     self._it = iter(loader)
     self.num_examples = num_examples
+    self._counts = {COUNT_PREFIX + k: 0 for k in LOST}
 
   def __iter__(self):
     return self
 
   def __next__(self) -> types.Batch:
-    return to_batch(next(self._it))
+    tree = dict(next(self._it))
+    lost = tree.pop('lost')
+    self._counts = {COUNT_PREFIX + k: int(np.sum(lost[k])) for k in LOST}
+    return to_batch(tree)
+
+  def counts(self) -> dict[str, int]:
+    """Of the batch last returned (zeros before the first), summed over its examples (and the
+    frames of clips): 'lost_radar_points', the radar points beyond cfg.data.max_pc, and
+    'lost_boxes', the ground-truth boxes beyond cfg.data.max_objs (LOST)."""
+    return dict(self._counts)
 
   def get_state(self):
     return self._it.get_state()
@@ -322,6 +366,10 @@ class SequenceData:
 
   frames: types.Frame with leading [T] (valid False on padding); boxes: types.Boxes [T,O]
   (ground truth); sample_tokens: the num_frames real tokens in order.
+  lost: {LOST key: [T] int64}, per frame what the reader's fixed sizes cut (0 on padding):
+    'radar_points', the radar points beyond cfg.data.max_pc (not in frames.radar / pc_dep);
+    'boxes', the ground-truth boxes beyond cfg.data.max_objs (not in `boxes` as read from the
+    cache or dataroot, after the occlusion filter).
   """
   scene_name: str
   camera: str
@@ -329,6 +377,7 @@ class SequenceData:
   boxes: types.Boxes
   sample_tokens: list[str]
   num_frames: int
+  lost: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def _stack_padded(items: list[dict], t_max: int) -> dict:
@@ -390,5 +439,6 @@ def load_sequences(source, version: str, split: str | None, cameras: Sequence[st
     out.append(SequenceData(
         scene_name=str(recs[0]['scene_name']), camera=str(recs[0]['camera']),
         frames=types.Frame(**frames), boxes=types.Boxes(**boxes),
-        sample_tokens=[str(r['sample_token']) for r in recs], num_frames=len(recs)))
+        sample_tokens=[str(r['sample_token']) for r in recs], num_frames=len(recs),
+        lost=_stack_padded([e['lost'] for e in examples], t_max)))
   return out

@@ -110,6 +110,19 @@ class Preset:
   reflector_p: float = 0.3
   ghost_rate: float = 1.5
   multipath: float = 0.15
+  park_back: float = 0.0
+  traffic_gap: float = float('inf')
+  cycle_gap: float = float('inf')
+  median_gap: float = float('inf')
+  crowd_gap: float = float('inf')
+  cycle_strip: tuple[int, ...] = ()
+  rack_gap: float = 1.0
+
+  @property
+  def crowded(self) -> bool:
+    """Whether the world adds the extra traffic, cyclists, median or sidewalk crowd (`_crowd`)."""
+    return bool(self.cycle_strip) or any(np.isfinite(g) for g in (
+        self.traffic_gap, self.cycle_gap, self.median_gap, self.crowd_gap))
 
 
 PRESETS = {
@@ -125,6 +138,9 @@ PRESETS = {
                    cone_gap=6.0, barrier_gap=3.4, ahead=0.5, max_ahead=40.0, radar_gain=2.0,
                    radar_min_gain=0.8, radar_inset=0.5, reflector_p=0.1, ghost_rate=0.5,
                    multipath=0.05),
+    'dense': Preset(name='dense', v_ego=(2.0, 5.0), far=50.0, park_fill=0.95, park_car=0.85,
+                    park_back=45.0, traffic_gap=6.0, cycle_gap=8.0, median_gap=3.0,
+                    crowd_gap=1.2, cycle_strip=(-1,), rack_gap=0.6),
 }
 
 
@@ -495,8 +511,8 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration,
     sign = 1 if any(lo < s < hi for lo, hi in busy) else rng.choice([-1, 1])
     b.static('pedestrian', along(road, s, sign * u(11, 13)) + np.r_[0, 0, u(-np.pi, np.pi)])
   # Parked rows (runs of identical colour), a parked truck or trailer among them.
-  for sign in (-1, 1):
-    s, row_col = s_ego + u(-5, 10), CLASSES['car'].palette[rng.integers(6)]
+  for sign in [s for s in (-1, 1) if s not in pre.cycle_strip]:
+    s, row_col = s_ego - pre.park_back + u(-5, 10), CLASSES['car'].palette[rng.integers(6)]
     while s < far:
       hit = [hi for lo, hi in (busy if sign < 0 else left_busy) if lo < s + 13 and s < hi] + [
           s_x + 14 for _ in range(1) if s_x - 14 < s + 13 and s < s_x + 14]
@@ -514,4 +530,148 @@ def _populate(b: _Builder, rng, road, s_ego, s_end, v_ego, duration,
         s += 2 * half + u(1.0, 4.0)
       else:
         s += u(5, 12)
+  if pre.crowded:
+    _crowd(b, rng, road, s_ego, far, v_ego, duration, pre, busy, s_x)
   return s_x
+
+
+CHECK_DT = 0.2  # time step of the extra agents' clearance checks, s
+
+
+def _footprint(row: dict, times: np.ndarray) -> np.ndarray:
+  """[T,5] ground footprint (x, y, yaw, half length, half width; m, rad) of a builder row at
+  times [T] (s), as World.states places it."""
+  s, _ = _arc_length(np.array([row['profile']]), times[:, None])
+  path = row['path']
+  idx = np.clip(s[:, 0] / DS, 0, len(path) - 1.001)
+  i0 = np.floor(idx).astype(int)
+  f = idx - i0
+  p0, p1 = path[i0], path[i0 + 1]
+  xy = p0[:, :2] * (1 - f[:, None]) + p1[:, :2] * f[:, None]
+  yaw = p0[:, 2] + f * np.angle(np.exp(1j * (p1[:, 2] - p0[:, 2])))
+  half = np.broadcast_to(row['size'][[1, 0]] / 2, (len(times), 2))
+  return np.concatenate([xy, yaw[:, None], half], -1)
+
+
+def _overlap(boxes: np.ndarray, box: np.ndarray, margin: float) -> np.ndarray:
+  """[N] whether footprints boxes [N,T,5] come closer than margin (m) to box [T,5] at some time
+  (separating axis test of the oriented rectangles, grown by the margin)."""
+  d = boxes[..., :2] - box[:, :2]
+  apart = np.zeros(d.shape[:-1], bool)
+  for th in (boxes[..., 2], boxes[..., 2] + np.pi / 2, np.broadcast_to(box[:, 2], d.shape[:-1]),
+             np.broadcast_to(box[:, 2] + np.pi / 2, d.shape[:-1])):
+    reach = [b[..., 3] * np.abs(np.cos(b[..., 2] - th)) + b[..., 4] * np.abs(np.sin(b[..., 2] - th))
+             for b in (boxes, box)]
+    proj = d[..., 0] * np.cos(th) + d[..., 1] * np.sin(th)
+    apart |= np.abs(proj) > reach[0] + reach[1] + margin
+  return ~apart.all(-1)
+
+
+class _Space:
+  """The builder's agents' footprints over the scene: adds agents only where they fit."""
+
+  def __init__(self, b: _Builder, duration: float):
+    self.b = b
+    self.times = np.linspace(0.0, duration, int(np.ceil(duration / CHECK_DT)) + 1)
+    self.boxes = np.stack([_footprint(r, self.times) for r in b.rows])
+
+  def add(self, name, path, margin=0.3, **kw) -> bool:
+    """Adds an agent (_Builder.add's arguments) if it stays margin (m) clear of all others."""
+    i = self.b.add(name, path, **kw)
+    box = _footprint(self.b.rows[i], self.times)
+    if _overlap(self.boxes, box, margin).any():
+      self.b.rows.pop()
+      return False
+    self.boxes = np.concatenate([self.boxes, box[None]])
+    return True
+
+  def static(self, name, pose, **kw) -> bool:
+    """A stationary agent at pose (x, y, heading), if it fits."""
+    return self.add(name, _integrate(pose[0], pose[1], pose[2], np.zeros(4)), **kw)
+
+
+def _stream(space: _Space, rng, line, d, lo, hi, gap, names, p, v=0.0, margin=0.3,
+            across=False, skip=(), **kw):
+  """Agents of classes `names` (probabilities p) one after another along polyline `line` at
+  lateral offset d (m), from arc length lo to hi with free gaps of about `gap` (m).
+
+  They all drive or walk at speed v (m/s), or with v = 0 stand still facing anywhere, or across
+  the line (`across`: parked side by side, kw such as parked=True go to _Builder.add). Those that
+  would come within margin (m) of another agent at some time are left out, and none starts in the
+  stretches `skip` ((lo, hi) arc lengths on `line`).
+  """
+  s = lo + rng.uniform(0, gap)
+  while s < hi:
+    name = names[rng.choice(len(names), p=p)]
+    half = 0.5 * CLASSES[name].size[0 if across else 1]  # along the line
+    hit = [b for a, b in skip if a < s + 2 * half and s < b]
+    if hit:
+      s = max(hit)
+      continue
+    if v > 0:
+      space.add(name, offset(line, d), margin, s0=s + half, v0=v, **kw)
+    else:
+      turn = np.pi / 2 + rng.uniform(-0.15, 0.15) if across else rng.uniform(-np.pi, np.pi)
+      space.static(name, along(line, s + half, d) + np.r_[0, 0, turn], margin=margin, **kw)
+    s += 2 * half + gap * rng.uniform(0.5, 1.5)
+
+
+def _crowd(b: _Builder, rng, road, s_ego, s_hi, v_ego, duration, pre: Preset, busy, s_x):
+  """The dense preset's extra agents along the main road from pre.park_back behind the ego's
+  first position s_ego to s_hi (arc lengths, m); v_ego in m/s, duration in s.
+
+  In this order (the earlier keep their place): cones and barriers on the centre line (every
+  pre.median_gap m); bicycles and motorcycles parked across the parking strips of the sides
+  pre.cycle_strip (every pre.rack_gap m); cyclists along both road edges (pre.cycle_gap);
+  traffic in all four lanes (pre.traffic_gap); pedestrians on both sidewalks, standing at the
+  kerb and at the shop fronts or walking in one lane each way (pre.crowd_gap). An agent that
+  would come too near another at some time of the scene is left out; no cycles are parked in the
+  right verge's `busy` stretches (bus stop, works, junction), nobody stands in the side road
+  (at arc length s_x).
+  """
+  u = rng.uniform
+  s_lo = s_ego - pre.park_back
+  space = _Space(b, duration)
+  back = road[::-1].copy()
+  back[:, 2] += np.pi
+  total = (len(road) - 1) * DS
+
+  def run(line, v):  # arc lengths on `line` that cover [s_lo, s_hi] over the scene at speed v
+    lo, hi = (s_lo, s_hi) if line is road else (total - s_hi, total - s_lo)
+    return lo - v * duration, hi
+
+  if np.isfinite(pre.median_gap):
+    s, k = s_lo + u(0, pre.median_gap), 0
+    while s < s_hi:  # barriers lie along the road, between two cones
+      turn = np.pi / 2 + u(-0.05, 0.05) if k % 3 == 0 else u(-np.pi, np.pi)
+      space.static('barrier' if k % 3 == 0 else 'traffic_cone',
+                   along(road, s, 0.0) + np.r_[0, 0, turn], margin=0.2)
+      s, k = s + pre.median_gap * u(0.8, 1.2), k + 1
+  side = (s_x - ROAD_HALF - 1, s_x + ROAD_HALF + 1)
+  for sign in pre.cycle_strip:
+    _stream(space, rng, road, sign * PARK, s_lo, s_hi, pre.rack_gap, ('bicycle', 'motorcycle'),
+            (0.7, 0.3), margin=0.15, across=True, skip=busy if sign < 0 else [(s_x - 14, s_x + 14)],
+            parked=True, rider=False)
+  if np.isfinite(pre.cycle_gap):
+    for line in (road, back):
+      v = u(3.5, 5.0)
+      _stream(space, rng, line, -6.7, *run(line, v), pre.cycle_gap, ('bicycle',), (1.0,), v,
+              margin=0.1)
+  if np.isfinite(pre.traffic_gap):
+    small, big = ('car', 'motorcycle'), ('car', 'truck', 'bus', 'motorcycle')
+    # No big vehicles beside the ego and a free stretch around it in its lane (they would hide
+    # the street from every camera).
+    for line, d, names, p, v, skip in (
+        (road, -1.5 * LANE, small, (0.7, 0.3), v_ego, [(s_ego - 15, s_ego + 35)]),
+        (road, -0.5 * LANE, small, (0.7, 0.3), v_ego * u(1.0, 1.1), []),
+        (back, -0.5 * LANE, small, (0.8, 0.2), u(6, 10), []),
+        (back, -1.5 * LANE, big, (0.8, 0.1, 0.04, 0.06), u(5, 9), [])):
+      _stream(space, rng, line, d, *run(line, v), pre.traffic_gap, names, p, v, margin=0.15,
+              skip=skip)
+  if np.isfinite(pre.crowd_gap):
+    for sign in (-1, 1):
+      # Rows clear of the parked vehicles and cycles, the poles (13 to 16 m out) and buildings.
+      for d, v in ((10.4, 0.0), (11.5, u(1.0, 1.4)), (12.5, -u(1.0, 1.4)), (16.7, 0.0)):
+        line, skip = (road, side) if v >= 0 else (back, (total - side[1], total - side[0]))
+        _stream(space, rng, line, sign * d if v >= 0 else -sign * d, *run(line, abs(v)),
+                pre.crowd_gap, ('pedestrian',), (1.0,), abs(v), margin=0.25, skip=[skip])

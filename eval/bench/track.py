@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from configs import paper_nuscenes
 from cftrack_jax import association
 from cftrack_jax import gt_detections
 from cftrack_jax import tracking
@@ -159,6 +160,7 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
 
 
 # The six nuScenes cameras' headings (deg, left positive) of the scene-mode benchmark's rig.
+POOL_SLOTS = (128, 256, 512)   # the six-camera rows' track pools M (scene_association_*_mM)
 RIG_YAWS = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)
 
 
@@ -215,18 +217,25 @@ def bench_six_cameras(frames: int = 8, repeats: int = 3) -> dict:
   net_fn = jax.jit(jax.vmap(jax.vmap(
       lambda f: detect(variables, f, jnp.zeros(hw + (1,)), f.image, None))))
   replay = rig.replace(extra=jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), dets))  # [C,T,K]
-  replay_fn = jax.jit(lambda s: scene_tracking.track_scene(file_detections.replay, None, s,
-                                                           track_cfg, merge))
+  replay_fn = jax.jit(lambda s, c: scene_tracking.track_scene(file_detections.replay, None, s,
+                                                              c, merge))
   per = lambda ms: ms / frames
   scene_ms = suite.median_ms(lambda: scene_fn(variables, rig), repeats)
   camera_ms = suite.median_ms(lambda: camera_fn(variables, jax.tree.map(lambda x: x[None], rig)),
                               repeats)
   net_ms = suite.median_ms(lambda: net_fn(rig.frames), repeats)
-  assoc_ms = suite.median_ms(lambda: replay_fn(replay), repeats)
-  return {'six_cameras_frames': frames, 'scene_mode_ms_per_sample': per(scene_ms),
-          'camera_mode_ms_per_sample': per(camera_ms), 'network_ms_per_sample': per(net_ms),
-          'scene_association_ms_per_sample': per(assoc_ms),
-          'scene_association_share': assoc_ms / net_ms}
+  assoc_ms = suite.median_ms(lambda: replay_fn(replay, track_cfg), repeats)
+  out = {'six_cameras_frames': frames, 'scene_mode_ms_per_sample': per(scene_ms),
+         'camera_mode_ms_per_sample': per(camera_ms), 'network_ms_per_sample': per(net_ms),
+         'scene_association_ms_per_sample': per(assoc_ms),
+         'scene_association_share': assoc_ms / net_ms,
+         'scene_association_slots': int(track_cfg.num_slots)}
+  # The same at the pool sizes of `cftrack study capacity` and the paper config's default.
+  for m in sorted({*POOL_SLOTS, int(paper_nuscenes.track_config().num_slots)}):
+    ms = suite.median_ms(lambda m=m: replay_fn(replay, track_cfg.replace(num_slots=m)), repeats)
+    out[f'scene_association_ms_per_sample_m{m}'] = per(ms)
+    out[f'scene_association_share_m{m}'] = ms / net_ms
+  return out
 
 
 def bench_track(frames: int = 64, scene_frames: int = 40, repeats: int = 20, detect_fn=None,
