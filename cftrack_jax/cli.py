@@ -13,6 +13,8 @@ import argparse
 import importlib
 import sys
 
+from cftrack_jax import interrupts
+
 # subcommand -> (module whose run(args) does the work, one-line help)
 _COMMANDS = {
     'synth': ('cftrack_jax.data.synth', 'write a synthetic world as a nuScenes dataset'),
@@ -59,6 +61,7 @@ _ERRORS = (
     ('eval.validate', 'ResultsError'),
     ('eval.bench.suite', 'BenchError'),
     ('cftrack_jax.import_weights', 'WeightsError'),
+    ('cftrack_jax.torch_file', 'TorchFileError'),
 )
 
 
@@ -294,6 +297,10 @@ def _add_import(p: argparse.ArgumentParser) -> None:
   p.add_argument('--out', required=True,
                  help='the run folder to write (new or empty): for track --checkpoint and '
                  'train --config.init_from')
+  p.add_argument('--allow-partial', action='store_true',
+                 help="also import a file that fills less than 50%% of the network's parameter "
+                 'and BatchNorm elements (import_weights.MIN_SHARE; e.g. one that matches none '
+                 "of its keys), the rest at the config's fresh init; refused without it")
   p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.model.pre_hm=false).'
 
 
@@ -316,22 +323,37 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-  argv = sys.argv[1:] if argv is None else list(argv)
-  parser = build_parser()
-  args, rest = parser.parse_known_args(argv)
-  overrides = [a for a in rest if a.startswith('--config.')]
-  unknown = [a for a in rest if not a.startswith('--config.')]
-  if unknown or (overrides and args.command not in _OVERRIDES):
-    parser.error(f'unrecognized arguments: {" ".join(unknown or overrides)}')
-  args.overrides = overrides
-  try:
-    return _dispatch(args)
-  except Exception as e:  # pylint: disable=broad-except
-    if args.debug or not isinstance(e, _project_errors()):
-      raise
-    _close_progress_bars()
-    print(f'cftrack {args.command}: error: {e}', file=sys.stderr)
-    return 2
+  """Runs a command line (default sys.argv[1:]); returns its exit status.
+
+  Ctrl-C (cftrack_jax/interrupts.py): the command stops, what it wrote to its --out is removed
+  (synth, track, viz, import), and `cftrack <command>: interrupted` is the one line printed. The
+  process's own command line (argv None) then ends with status 130 within a few seconds, even
+  inside an XLA compilation; an in-process caller (argv given) gets the KeyboardInterrupt back.
+  """
+  own = argv is None
+  argv = sys.argv[1:] if own else list(argv)
+  handler = interrupts.Interrupts(interrupts.command_of(argv), install=own)
+  with handler:
+    try:
+      parser = build_parser()
+      args, rest = parser.parse_known_args(argv)
+      handler.command = args.command
+      overrides = [a for a in rest if a.startswith('--config.')]
+      unknown = [a for a in rest if not a.startswith('--config.')]
+      if unknown or (overrides and args.command not in _OVERRIDES):
+        parser.error(f'unrecognized arguments: {" ".join(unknown or overrides)}')
+      args.overrides = overrides
+      handler.guard = interrupts.out_guard(args.command, args)
+      try:
+        return _dispatch(args)
+      except Exception as e:  # pylint: disable=broad-except
+        if args.debug or not isinstance(e, _project_errors()):
+          raise
+        _close_progress_bars()
+        print(f'cftrack {args.command}: error: {e}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+      return handler.interrupted()
 
 
 def _dispatch(args: argparse.Namespace) -> int:

@@ -29,7 +29,11 @@ on image + radar features). Arrays the file lacks keep the config's fresh init (
 `cftrack train` with config.seed) and are reported `new`. A tensor whose shape does not fit is a
 WeightsError naming the key and both shapes (CenterFusion's load_model would skip it silently):
 the config must describe the checkpoint's network (data.num_classes, model.channels,
-model.node, ...).
+model.node, ...). A file that fills less than MIN_SHARE (half) of the network's parameter and
+BatchNorm elements (one that matches no key, an empty state dict, a backbone alone) is a
+WeightsError unless allow_partial (`cftrack import --allow-partial`): the run folder would be
+mostly fresh init. A loaded tensor with a NaN or infinite value, or a BatchNorm running_var
+below 0, is a WeightsError naming the key (the network would output nothing usable).
 
 `import_checkpoint` writes W as `cftrack train` would have, at step 0: W/config.json, the
 TrainState (imported params / batch_stats, a fresh Adam state, the trainer's rng) in
@@ -49,16 +53,22 @@ import os
 import pathlib
 import re
 import shutil
+import tempfile
 from typing import Any, Callable
 
 import jax
 import numpy as np
 from flax import traverse_util
 
+from cftrack_jax import interrupts
 from cftrack_jax import torch_file
 from cftrack_jax.model import heads as heads_lib
 
 PC_CHANNELS = 3   # pc_hm channels the secondary heads see besides the image features
+# The least share of the network's parameter and BatchNorm elements the file must fill (without
+# allow_partial). Every released file fills over 90% of its config's network; DLA-34's base
+# alone about 70% of the paper network's; a file of another network's names 0%.
+MIN_SHARE = 0.5
 
 
 class WeightsError(ValueError):
@@ -304,8 +314,49 @@ def _fresh_variables(config) -> dict[str, np.ndarray]:
   return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(variables, sep='/').items()}
 
 
+def _value_problem(key: str, path: str, value: np.ndarray) -> str | None:
+  """Why a file tensor cannot be loaded into `path` (non-finite values, a negative variance)."""
+  if value.dtype.kind not in 'fc':
+    return None
+  bad = ~np.isfinite(value)
+  if bad.any():
+    return (f'{key} holds {int(bad.sum())} non-finite value(s) of its {value.size} (e.g. '
+            f'{value.reshape(-1)[np.argmax(bad.reshape(-1))]}): a diverged or corrupt '
+            'checkpoint')
+  if path.endswith('/var') and path.startswith('batch_stats/') and value.size and \
+      value.min() < 0:
+    return (f'{key} (a BatchNorm running_var) holds {int((value < 0).sum())} negative '
+            f'value(s), the least {value.min():g}: a variance is >= 0')
+  return None
+
+
+def _share(shapes: dict, paths) -> tuple[int, int]:
+  """(elements of `paths`, elements of all of `shapes`)."""
+  size = lambda p: int(np.prod(shapes[p].shape))
+  return sum(size(p) for p in paths), sum(size(p) for p in shapes)
+
+
+def _check_share(sd: dict, loaded: list[str], shapes: dict, source: str) -> None:
+  """WeightsError unless the file's `loaded` arrays hold MIN_SHARE of the network's elements."""
+  got, total = _share(shapes, loaded)
+  if total and got >= MIN_SHARE * total:
+    return
+  if not sd:
+    what = 'its state dict is empty'
+  elif not loaded:
+    what = (f'none of its {len(sd)} tensors matches an array of this network (e.g. '
+            f'{", ".join(list(sd)[:3])}): is it a CenterFusion / CenterTrack checkpoint?')
+  else:
+    what = f'{len(loaded)} arrays from its {len(sd)} tensors'
+  raise WeightsError(
+      f'{source}: fills {got} of the network\'s {total} parameter and BatchNorm elements '
+      f'({100 * got / max(total, 1):.1f}%, less than the {MIN_SHARE:.0%} required): {what}; '
+      '--allow-partial imports it anyway, the rest at the config\'s fresh init')
+
+
 def convert(sd: dict[str, np.ndarray], config, *, fresh: dict | None = None,
-            source: str = 'the checkpoint') -> tuple[dict, ImportReport]:
+            source: str = 'the checkpoint', allow_partial: bool = False
+            ) -> tuple[dict, ImportReport]:
   """({'params', 'batch_stats'} of CFTrackNet(config) as NumPy, the report) from a state dict.
 
   Args:
@@ -315,8 +366,11 @@ def convert(sd: dict[str, np.ndarray], config, *, fresh: dict | None = None,
       the config's own init (one jit compile, ~10 s on a CPU), computed only if something is
       missing.
     source: the file's name, for the report and the errors.
+    allow_partial: import a file that fills less than MIN_SHARE of the network too.
   Raises:
-    WeightsError: a tensor whose shape does not fit, or a neck of the other node type.
+    WeightsError: a tensor whose shape does not fit, or a neck of the other node type; a
+      loaded tensor with non-finite values or a negative BatchNorm variance; a file that fills
+      less than MIN_SHARE of the network (unless allow_partial).
   """
   from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
   shapes = traverse_util.flatten_dict(network.variable_shapes(config), sep='/')
@@ -350,6 +404,9 @@ def convert(sd: dict[str, np.ndarray], config, *, fresh: dict | None = None,
       mismatched.append(f'{key} is {tuple(tensor.shape)} in the file, {path} is '
                         f'{_torch_shape(tuple(want.shape))} here (torch order)')
       continue
+    problem = _value_problem(key, path, value)
+    if problem:
+      raise WeightsError(f'{source}: {problem}')
     values[path] = np.asarray(value, dtype=want.dtype)
     report.mapping[key] = path
   if mismatched:
@@ -361,6 +418,8 @@ def convert(sd: dict[str, np.ndarray], config, *, fresh: dict | None = None,
         f'model.head_conv, model.sec_head_conv, ...): {shown}')
   report.loaded = sorted(values)
   report.new = sorted(set(shapes) - set(values), key=_order)
+  if not allow_partial:
+    _check_share(sd, report.loaded, shapes, source)
   if report.new:
     if fresh is None:
       fresh = _fresh_variables(config)
@@ -409,17 +468,32 @@ def _check_out(out: pathlib.Path) -> None:
                        'folder)')
 
 
-def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.PathLike
-                      ) -> ImportReport:
+def _check_writable(out: pathlib.Path) -> None:
+  """WeightsError naming the folder unless the run folder can be made beside `out` (tried: a
+  probe folder in the nearest existing folder above it, removed again), before any work."""
+  where = out.absolute().parent
+  while not where.exists() and where != where.parent:
+    where = where.parent
+  if not where.is_dir():
+    raise WeightsError(f'--out {out}: {where} is a file, not a folder')
+  try:
+    probe = tempfile.mkdtemp(prefix=f'.{out.name}.probe-', dir=where)
+  except OSError as e:
+    raise WeightsError(f'--out {out}: cannot create a folder in {where} ({e.strerror or e}); '
+                       'choose a folder you can write') from None
+  os.rmdir(probe)
+
+
+def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.PathLike,
+                      allow_partial: bool = False) -> ImportReport:
   """Reads a torch checkpoint, converts it for `config` and writes the run folder `out_dir`.
 
   out_dir gets config.json, checkpoints/0 (the TrainState, orbax) and import.json (the report,
-  the source file's name, epoch and sha256), all or nothing.
+  the source file's name, epoch and sha256), all or nothing. allow_partial: as `convert`'s.
   """
-  from train import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
-  from train import config_util  # pylint: disable=g-import-not-at-top
   src, out = pathlib.Path(pth_path), pathlib.Path(out_dir)
   _check_out(out)
+  _check_writable(out)
   try:
     obj = torch_file.load(src)
   except torch_file.TorchFileError as e:
@@ -428,7 +502,7 @@ def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.Pat
     sd = state_dict(obj)
   except WeightsError as e:
     raise WeightsError(f'{src}: {e}') from None
-  variables, report = convert(sd, config, source=src.name)
+  variables, report = convert(sd, config, source=src.name, allow_partial=allow_partial)
   report.epoch = epoch_of(obj)
   state = train_state(variables, config)
   if 'association' in state.params and 'association' not in variables['params']:
@@ -437,6 +511,16 @@ def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.Pat
   out.parent.mkdir(parents=True, exist_ok=True)
   tmp = out.parent / f'.{out.name}.importing-{os.getpid()}'
   shutil.rmtree(tmp, ignore_errors=True)
+  with interrupts.discard_on_interrupt(tmp):   # a hard exit on Ctrl-C skips the except below
+    _write_run_folder(tmp, out, src, config, state, report)
+  return report
+
+
+def _write_run_folder(tmp: pathlib.Path, out: pathlib.Path, src: pathlib.Path, config, state,
+                      report: ImportReport) -> None:
+  """Writes the run folder into `tmp`, then renames it to `out` (removed on any failure)."""
+  from train import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  from train import config_util  # pylint: disable=g-import-not-at-top
   try:
     tmp.mkdir()
     config_util.write_config(config, tmp)
@@ -457,7 +541,6 @@ def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.Pat
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
-  return report
 
 
 def run(args: argparse.Namespace) -> int:
@@ -465,7 +548,8 @@ def run(args: argparse.Namespace) -> int:
   from train import config_util  # pylint: disable=g-import-not-at-top
   config = config_util.apply_overrides(config_util.load_config(args.config),
                                        getattr(args, 'overrides', ()))
-  report = import_checkpoint(args.checkpoint, config, args.out)
+  report = import_checkpoint(args.checkpoint, config, args.out,
+                             allow_partial=bool(getattr(args, 'allow_partial', False)))
   print(report.summary())
   print(f'cftrack import: wrote {args.out} (step 0 of {args.config}); use it with '
         f'`cftrack track --checkpoint {args.out} ...` or '

@@ -20,6 +20,10 @@ A field is valid by the same rule in both (but for the NaN velocity). Every prob
 naming the sample token, the box index, the field and its value,
 "results['<token>'][<i>].<field> = <value>: <why>" (a missing field of a tool's file:
 "results['<token>'][<i>] has no '<field>'"); the callers put the file in front.
+
+Every reader parses the file with `load_json`, which also refuses a key that appears twice in
+one object (a sample token listed twice, a box with two `translation`s), naming the file and
+the key: plain json.load would keep the last copy and drop the rest without a word.
 """
 
 from __future__ import annotations
@@ -47,14 +51,54 @@ _MISSING = 'missing field'
 
 # ----------------------------------------------------------------------------- files
 def load_json(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
-  """The parsed JSON at `path`; `error` naming the file when it is unreadable or not JSON."""
+  """The parsed JSON at `path`; `error` naming the file when it is unreadable, not JSON, or
+  holds a key twice in one object (json.load would keep the last copy silently: a sample
+  token listed twice would lose the boxes of its first list)."""
+  repeated: dict[int, tuple[dict, list[str]]] = {}
+
+  def pairs_hook(pairs: list[tuple[str, Any]]) -> dict:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+      seen, twice = set(), []
+      for key, _ in pairs:
+        if key in seen and key not in twice:
+          twice.append(key)
+        seen.add(key)
+      repeated[id(out)] = (out, twice)   # the object itself keeps its id unique
+    return out
+
   try:
     with open(path) as f:
-      return json.load(f)
+      data = json.load(f, object_pairs_hook=pairs_hook)
   except OSError as e:
     raise error(f'{path}: cannot read: {e.strerror}') from None
   except json.JSONDecodeError as e:
     raise error(f'{path}: not valid JSON: {e}') from None
+  except UnicodeDecodeError as e:
+    raise error(f'{path}: not valid JSON: not UTF-8 text ({e.reason} at byte {e.start})'
+                ) from None
+  if repeated:
+    raise error(f'{path}: {_repeated_key(data, repeated)} (JSON keeps only its last copy; '
+                'every key of an object must be unique)')
+  return data
+
+
+def _repeated_key(data: Any, repeated: dict[int, tuple[dict, list[str]]]) -> str:
+  """Where load_json's first repeated key is: a sample token of "results", a box's field, or
+  another object's key."""
+  results = data.get('results') if isinstance(data, Mapping) else None
+  if isinstance(results, Mapping) and id(results) in repeated:
+    twice = repeated[id(results)][1]
+    more = f' (and {len(twice) - 1} more: {first(twice[1:])})' if len(twice) > 1 else ''
+    return f'results: sample token {twice[0]!r} appears more than once{more}'
+  if isinstance(results, Mapping):
+    for token, boxes in results.items():
+      for i, box in enumerate(boxes if isinstance(boxes, list) else ()):
+        if id(box) in repeated:
+          return f'results[{token!r}][{i}] has the field {repeated[id(box)][1][0]!r} twice'
+  if id(data) in repeated:
+    return f'the top level has the key {repeated[id(data)][1][0]!r} twice'
+  return f'an object has the key {next(iter(repeated.values()))[1][0]!r} twice'
 
 
 def results_of(data: Any, path: str | os.PathLike,

@@ -26,6 +26,10 @@ DataParallel training), `torch.cuda.<X>Storage`, dtype objects `torch.float32`, 
 storage is read to the host, whatever its location tag) and refuses any other
 global with a TorchFileError naming the file and the global, so reading a file never runs code
 from it. The very old tar format (torch < 0.4) and TorchScript archives are refused by name.
+A truncated or corrupt file fails with a TorchFileError naming it, whatever breaks inside (the
+test suite fuzzes cut and bit-flipped files), and never allocates more than the file holds:
+reads stop at its end, and a tensor record whose size, strides or offset do not fit its
+storage is refused before any of it is built.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import io
+import math
 import os
 import pathlib
 import pickle
@@ -109,14 +114,40 @@ def _ints(value, what: str) -> tuple[int, ...]:
   return tuple(value)
 
 
+def _fit_problem(storage: _Storage, offset: int, shape: tuple[int, ...],
+                 stride: tuple[int, ...]) -> str | None:
+  """Why a tensor view (element offset, size, strides) does not fit its storage, or None.
+
+  Checked on the record alone, before any element is read or allocated: sizes, strides and the
+  offset must be >= 0, the view must end inside the storage, and it may hold no more elements
+  than the storage (a checkpoint's tensors never repeat storage elements; a view of (100000,
+  100000) with strides (0, 0) over one element would allocate 37 GiB).
+  """
+  if any(d < 0 for d in shape) or any(st < 0 for st in stride) or offset < 0:
+    return 'negative size, stride or offset'
+  numel = math.prod(shape)
+  if numel == 0:
+    return None
+  if numel > storage.numel:
+    return f'{numel} elements, more than its storage {storage.key} holds ({storage.numel})'
+  last = offset + sum((d - 1) * st for d, st in zip(shape, stride))
+  if last >= storage.numel:
+    return f'reads past its storage {storage.key} of {storage.numel} elements'
+  return None
+
+
 def _rebuild_tensor(storage, storage_offset, size, stride):
   if not isinstance(storage, _Storage):
     raise TorchFileError(f'a tensor whose storage is a {type(storage).__name__}, not a storage')
-  if not isinstance(storage_offset, int):
+  if not isinstance(storage_offset, int) or isinstance(storage_offset, bool):
     raise TorchFileError(f'a tensor storage offset that is not an int: {storage_offset!r}')
   shape, stride = _ints(size, 'size'), _ints(stride, 'stride')
   if len(shape) != len(stride):
     raise TorchFileError(f'a tensor of size {shape} with strides {stride}')
+  problem = _fit_problem(storage, storage_offset, shape, stride)
+  if problem:
+    raise TorchFileError(f'a tensor of size {shape}, stride {stride}, offset {storage_offset}: '
+                         f'{problem}')
   return _TensorRef(storage, storage_offset, shape, stride)
 
 
@@ -202,16 +233,23 @@ class _Unpickler(pickle.Unpickler):
       raise TorchFileError(f'{self._path}: unknown persistent id {pid[:1]!r}')
     storage_type, key, _, numel = pid[1:5]
     view = pid[5] if len(pid) == 6 else None
-    if not isinstance(storage_type, StorageType) or not isinstance(numel, int) or numel < 0:
-      raise TorchFileError(f'{self._path}: bad storage id {pid!r}')
+    if (not isinstance(storage_type, StorageType) or not isinstance(numel, int)
+        or isinstance(numel, bool) or numel < 0):
+      raise TorchFileError(f'{self._path}: bad storage id {pid!r}'[:300])
     key = str(_text(key))
     root = self._storages.get(key)
     if root is None:
       root = self._storages[key] = _Storage(key, storage_type.dtype, numel)
+    elif root.dtype != storage_type.dtype or root.numel != numel:
+      raise TorchFileError(f'{self._path}: storage {key} is named as {root.numel} '
+                           f'{root.dtype} and as {numel} {storage_type.dtype} elements')
     if view is None:
       return root
+    if not isinstance(view, tuple) or len(view) != 3 or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in view[1:]):
+      raise TorchFileError(f'{self._path}: bad storage view {view!r}'[:300])
     view_key, offset, view_numel = view
-    if offset < 0 or offset + view_numel > root.numel:
+    if offset < 0 or view_numel < 0 or offset + view_numel > root.numel:
       raise TorchFileError(f'{self._path}: storage view {view!r} outside storage {key} of '
                            f'{root.numel} elements')
     return _Storage(key, root.dtype, int(view_numel), root.offset + int(offset))
@@ -225,15 +263,13 @@ def _tensor(ref: _TensorRef, data: dict[str, np.ndarray], path: str) -> np.ndarr
   flat = data[s.key][s.offset:s.offset + s.numel]
   if flat.dtype != s.dtype:   # two tensors viewing one storage with different dtypes
     raise TorchFileError(f'{path}: storage {s.key} is read as {flat.dtype} and {s.dtype}')
-  if any(d < 0 for d in ref.shape) or any(st < 0 for st in ref.stride) or ref.offset < 0:
+  problem = _fit_problem(dataclasses.replace(s, numel=flat.size), ref.offset, ref.shape,
+                         ref.stride)
+  if problem:
     raise TorchFileError(f'{path}: a tensor of size {ref.shape}, stride {ref.stride}, offset '
-                         f'{ref.offset}')
+                         f'{ref.offset}: {problem}')
   if 0 in ref.shape:
     return np.zeros(ref.shape, s.dtype)
-  last = ref.offset + sum((d - 1) * st for d, st in zip(ref.shape, ref.stride))
-  if last >= flat.size:
-    raise TorchFileError(f'{path}: a tensor of size {ref.shape}, stride {ref.stride}, offset '
-                         f'{ref.offset} reads past its storage {s.key} of {flat.size} elements')
   view = np.lib.stride_tricks.as_strided(
       flat[ref.offset:], ref.shape, tuple(st * flat.itemsize for st in ref.stride), writeable=False)
   return np.array(view, order='C')
@@ -306,17 +342,55 @@ def _load_zip(path: str, fileobj: BinaryIO) -> Any:
         record = f'{prefix}data/{key}'
         if record not in names:
           raise TorchFileError(f'{path}: storage record {record} is missing')
-        data[key] = _elements(zf.read(record), s, order == b'little', path, record)
+        nbytes = s.numel * s.dtype.itemsize
+        size = zf.getinfo(record).file_size
+        if size < nbytes:   # refused before reading: the record cannot hold the storage
+          raise TorchFileError(f'{path}: truncated or corrupt: {record} has {size} bytes, its '
+                               f'{s.numel} {s.dtype} elements need {nbytes}')
+        with zf.open(record) as member:
+          raw = member.read(nbytes)
+        data[key] = _elements(raw, s, order == b'little', path, record)
     except TorchFileError:
       raise
-    except (zipfile.BadZipFile, OSError, EOFError, pickle.UnpicklingError, ValueError,
-            TypeError, KeyError, IndexError, AttributeError) as e:
-      raise TorchFileError(f'{path}: truncated or corrupt ({type(e).__name__}: {e})') from None
+    except Exception as e:  # pylint: disable=broad-except (a corrupt archive: see `load`)
+      raise _corrupt(path, e) from None
   return _materialise(obj, data, path, {})
+
+
+class _Bounded:
+  """A binary file whose reads never ask for more than the bytes left in it: a corrupt length
+  in a pickle (a BINUNICODE of 4 GiB) or a storage header reads what is there (and is then
+  found truncated) instead of allocating what it claims."""
+
+  def __init__(self, f: BinaryIO):
+    self._f = f
+    self._size = os.fstat(f.fileno()).st_size
+
+  def _left(self) -> int:
+    return max(self._size - self._f.tell(), 0)
+
+  def read(self, n: int | None = -1) -> bytes:
+    left = self._left()
+    return self._f.read(left if n is None or n < 0 else min(n, left))
+
+  def readinto(self, buf) -> int:
+    data = self.read(len(memoryview(buf).cast('B')))
+    memoryview(buf).cast('B')[:len(data)] = data
+    return len(data)
+
+  def readline(self, limit: int = -1) -> bytes:
+    return self._f.readline(limit)
+
+  def peek(self, n: int = 1) -> bytes:
+    return self._f.peek(n)[:self._left()]
+
+  def tell(self) -> int:
+    return self._f.tell()
 
 
 def _load_legacy(path: str, f: BinaryIO) -> Any:
   storages: dict[str, _Storage] = {}
+  f = _Bounded(f)
   try:
     magic = _Unpickler(f, path, storages).load()
     if magic != MAGIC_NUMBER:
@@ -331,9 +405,8 @@ def _load_legacy(path: str, f: BinaryIO) -> Any:
     keys = _Unpickler(f, path, storages).load()
   except TorchFileError:
     raise
-  except (EOFError, pickle.UnpicklingError, ValueError, TypeError, KeyError, IndexError,
-          AttributeError, UnicodeDecodeError) as e:
-    raise TorchFileError(f'{path}: truncated or corrupt ({type(e).__name__}: {e})') from None
+  except Exception as e:  # pylint: disable=broad-except (a corrupt pickle: see `load`)
+    raise _corrupt(path, e) from None
   if not isinstance(keys, list):
     raise TorchFileError(f'{path}: the storage key list is a {type(keys).__name__}')
   del sys_info   # the storages' bytes are little-endian whatever the writer's byte order
@@ -359,17 +432,32 @@ def _load_legacy(path: str, f: BinaryIO) -> Any:
   return _materialise(obj, data, path, {})
 
 
+def _corrupt(path: str, e: BaseException) -> TorchFileError:
+  """The TorchFileError of an exception raised while reading `path` (one line, cut short)."""
+  text = ' '.join(str(e).split())
+  text = text if len(text) <= 200 else text[:197] + '...'
+  return TorchFileError(f'{path}: truncated or corrupt ({type(e).__name__}: {text})')
+
+
 def load(path: str | os.PathLike) -> Any:
   """The object `torch.save` wrote to `path`, tensors as NumPy arrays (see the module doc).
 
   Raises TorchFileError (naming the file) for a file that is neither format, is truncated or
-  corrupt, or names a global outside the checkpoint allowlist.
+  corrupt, or names a global outside the checkpoint allowlist. Any failure while reading the
+  file (zlib.error, struct.error, MemoryError from a corrupt length, NotImplementedError or
+  RuntimeError of a zip entry's flags, ...) is a TorchFileError naming the file and the cause;
+  a tensor record whose size, strides or offset do not fit its storage is refused before any
+  of it is allocated (`_fit_problem`).
   """
   path = pathlib.Path(path)
   name = str(path)
   if not path.is_file():
     raise TorchFileError(f'{name}: no such file')
-  with open(path, 'rb') as f:
+  try:
+    f = open(path, 'rb')  # pylint: disable=consider-using-with (closed below)
+  except OSError as e:
+    raise TorchFileError(f'{name}: cannot read: {e.strerror}') from None
+  with f:
     head = f.read(512)
     f.seek(0)
     try:
@@ -386,3 +474,5 @@ def load(path: str | os.PathLike) -> Any:
       if str(e).startswith(name):
         raise
       raise TorchFileError(f'{name}: {e}') from None   # raised while unpickling a tensor
+    except Exception as e:  # pylint: disable=broad-except (any failure reading the file)
+      raise _corrupt(name, e) from None

@@ -82,7 +82,7 @@ def run_config(checkpoint: str | None, config_path: str | None, overrides, datar
     if not path.exists():
       raise TrackError(f'--checkpoint {checkpoint}: no config.json (is it a cftrack train '
                        'workdir?)')
-    cfg = ml_collections.ConfigDict(json.loads(path.read_text()))
+    cfg = config_util.read_run_config(path)   # ConfigError naming the file if it is broken
     same = lambda a, b: pathlib.Path(a).resolve() == pathlib.Path(b).resolve()
     if cfg.get('cache_dir') and not (cfg.get('version') == version
                                      and same(cfg.get('dataroot', ''), dataroot)):

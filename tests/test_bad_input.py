@@ -1,17 +1,22 @@
-"""Broken input gives one clear line naming the file, field and value (issue 10, "bad input").
+"""Broken input gives one clear line naming the file, field and value (issue 10, "bad input";
+issue 22, its second round, with Ctrl-C).
 
-One test (or a few) per row of the issue's table, in its order, then the command line's common
-error handling. The real fixture is read-only: `broken_root` copies only the tables a test
-breaks into tmp_path and symlinks everything else; a sensor file to break is replaced by a copy.
-No network is compiled here.
+One test (or a few) per row of each issue's table, in its order, then (issue 10) the command
+line's common error handling. The real fixture is read-only: `broken_root` copies only the
+tables a test breaks into tmp_path and symlinks everything else; a sensor file to break is
+replaced by a copy. No network is compiled here (the Ctrl-C test runs `cftrack track` on
+perturbed ground truth in a subprocess: the tracker's compilation is one of its moments).
 """
 
 import json
 import os
 import pathlib
 import re
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -20,6 +25,7 @@ from nuscenes.utils.geometry_utils import BoxVisibility
 
 from cftrack_jax import cli
 from cftrack_jax import file_detections
+from cftrack_jax import interrupts
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data.nuscenes_reader import DataError
@@ -322,3 +328,487 @@ def test_unknown_errors_are_not_swallowed(monkeypatch, tmp_path):
   monkeypatch.setattr(convert, 'convert', boom)
   with pytest.raises(ZeroDivisionError):
     cli.main(['convert', '--dataroot', str(tmp_path), '--out', str(tmp_path / 'out')])
+
+
+# ============================================================================= issue 22
+# "Bad input, second round": one test (or a few) per row, in the issue's order.
+
+# ----------------------------------------------------------------------------- scene cameras
+def _track_gt_argv(root, out, *flags) -> list[str]:
+  return ['track', '--detections', 'gt', '--dataroot', str(root), '--out', str(out), *flags]
+
+
+@pytest.mark.parametrize('value,message', [
+    ('CAM_FRONT,CAM_FRONT', "config key data.cameras = ('CAM_FRONT', 'CAM_FRONT'): 'CAM_FRONT' "
+     'appears 2 times; list each camera once'),
+    ('CAM_FRONT,CAM_BACK,CAM_FRONT', "'CAM_FRONT' appears 2 times"),
+    ('', 'config key data.cameras = (): must name at least one camera channel'),
+])
+def test_duplicate_or_no_cameras_are_refused_at_parsing(synth_root, tmp_path, capsys, value,
+                                                        message):
+  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  override = f'--config.data.cameras={value}'
+  with pytest.raises(config_util.ConfigError, match=re.escape(message)):
+    config_util.apply_overrides(synthetic_small.get_config(), [override])
+  argv = _track_gt_argv(synth_root, tmp_path / 'tracked', override, '--config.track.mode=scene')
+  assert cli.main(argv) == 2
+  line = _one_error_line(capsys.readouterr().err, 'track')
+  assert message in line and 'split' not in line   # the key, not the split, is named
+  assert not (tmp_path / 'tracked').exists()
+
+
+# ----------------------------------------------------------------------------- the noise
+@pytest.mark.parametrize('text,message', [
+    ('center_px=nan', 'noise center_px must be a finite number, got nan'),
+    ('depth_m=nan', 'noise depth_m must be a finite number, got nan'),
+    ('fp=nan', 'noise fp must be a finite number, got nan'),
+    ('seed=nan', 'noise seed must be a finite number, got nan'),
+    ('fp=-1', 'noise fp must be >= 0'),
+])
+def test_non_finite_noise_is_refused_naming_the_key(text, message):
+  from cftrack_jax import gt_detections  # pylint: disable=g-import-not-at-top
+  with pytest.raises(ValueError, match=re.escape(message)):
+    gt_detections.Noise.parse(text)
+
+
+def test_many_false_boxes_get_their_slots_or_are_refused():
+  """fp=500: as many false-box slots as the draws need (2 fp), not 8 without a word; fewer slots
+  than fp asked for are refused."""
+  from cftrack_jax import gt_detections  # pylint: disable=g-import-not-at-top
+  assert gt_detections.Noise.parse('fp=500').num_fp_slots == 1000
+  with pytest.raises(ValueError, match=r'fp=500 false boxes per frame do not fit 8 false-box'):
+    gt_detections.Noise.parse('fp=500', num_fp_slots=8)
+
+
+def test_track_refuses_nan_noise_on_one_line(real_root, tmp_path, track_cache, capsys):
+  argv = _track_gt_argv(real_root, tmp_path / 'tracked', '--noise', 'seed=nan',
+                        f'--config.cache_dir={track_cache}')
+  assert cli.main(argv) == 2
+  line = _one_error_line(capsys.readouterr().err, 'track')
+  assert 'noise seed must be a finite number, got nan' in line
+  assert not (tmp_path / 'tracked').exists()
+
+
+# ----------------------------------------------------------------------------- clip training
+@pytest.mark.parametrize('value', ['1', '-2'])
+def test_clip_frames_of_one_or_negative_is_refused(tmp_path, capsys, value):
+  override = f'--config.loss.clip_frames={value}'
+  message = (f'config key loss.clip_frames = {value}: must be 0 (the frame-pair loss) or an '
+             'integer >= 2')
+  with pytest.raises(config_util.ConfigError, match=re.escape(message)):
+    config_util.parse_train_argv(_train_argv(tmp_path / 'run', override)[1:])
+  assert cli.main(_train_argv(tmp_path / 'run', override)) == 2
+  assert message in _one_error_line(capsys.readouterr().err, 'train')
+  assert not (tmp_path / 'run').exists()
+
+
+def _longest_train_scene(root) -> int:
+  from nuscenes.utils import splits  # pylint: disable=g-import-not-at-top
+  names = set(splits.create_splits_scenes()['mini_train'])
+  scenes = json.loads((root / 'v1.0-mini' / 'scene.json').read_text())
+  return max(s['nbr_samples'] for s in scenes if s['name'] in names)
+
+
+def test_clip_longer_than_every_scene_names_the_key_before_writing(synth_root, tmp_path, capsys):
+  longest = _longest_train_scene(synth_root)
+  workdir = tmp_path / 'run'
+  argv = _train_argv(workdir, f'--config.dataroot={synth_root}',
+                     f'--config.loss.clip_frames={longest + 1}')
+  assert cli.main(argv) == 2
+  line = _one_error_line(capsys.readouterr().err, 'train')
+  assert (f'config key loss.clip_frames = {longest + 1}: longer than every scene of '
+          f"data.train_split 'mini_train' in {synth_root} (the longest has {longest} samples)"
+          in line), line
+  assert not workdir.exists()   # no config.json left behind
+  cfg = config_util.parse_train_argv(  # as long as the longest scene: a clip
+      _train_argv(workdir, f'--config.dataroot={synth_root}',
+                  f'--config.loss.clip_frames={longest}')[1:]).config
+  assert cfg.loss.clip_frames == longest and not workdir.exists()
+
+
+# ----------------------------------------------------------------------------- repeated tokens
+_DUPLICATED = ('{"meta": {"use_camera": true, "use_lidar": false, "use_radar": true, '
+               '"use_map": false, "use_external": false}, "results": {"a": [BOX], "b": [], '
+               '"a": []}}')
+
+
+def _duplicated_file(tmp_path, name: str, box: dict) -> pathlib.Path:
+  path = tmp_path / name
+  path.write_text(_DUPLICATED.replace('BOX', json.dumps(box)))
+  return path
+
+
+def test_a_sample_token_listed_twice_is_refused_by_every_reader(tmp_path):
+  from cftrack_jax import results_format  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.viz import scene as viz_scene  # pylint: disable=g-import-not-at-top
+  dets = _duplicated_file(tmp_path, 'dets.json', _box(sample_token='a'))
+  tracks = _duplicated_file(tmp_path, 'tracking_results.json', dict(
+      _box(sample_token='a'), tracking_id='1', tracking_name='car', tracking_score=0.5))
+  why = "results: sample token 'a' appears more than once"
+  with pytest.raises(file_detections.DetectionsFileError, match=f'{dets}: {why}'):
+    file_detections.load_results(dets)                     # track --detections FILE
+  with pytest.raises(validate.ResultsError, match=f'{tracks}: {why}'):
+    validate.validate_file(tracks, 'tracking', ['a', 'b'], ['car'])   # eval
+  with pytest.raises(viz_scene.VizError, match=f'{tracks}: {why}'):
+    viz_scene.load_results(tmp_path)                       # viz
+  field = tmp_path / 'field.json'   # a box with a field twice: named too
+  field.write_text('{"results": {"a": [{"size": [1, 1, 1], "size": [2, 2, 2]}]}}')
+  with pytest.raises(ValueError, match=r"results\['a'\]\[0\] has the field 'size' twice"):
+    results_format.load_json(field)
+
+
+def test_track_refuses_a_repeated_sample_token_on_one_line(real_root, tmp_path, track_cache,
+                                                          capsys):
+  src = json.loads((real_root / 'results' /
+                    'trelpy_pointpillars_lidar_det_scene-0916.json').read_text())['results']
+  token = next(iter(src))
+  text = json.dumps({'meta': {}, 'results': src})
+  path = tmp_path / 'dets.json'
+  path.write_text(text[:-2] + f', {json.dumps(token)}: []' + text[-2:])   # the token again
+  assert cli.main(_track_cli(real_root, tmp_path, track_cache, path)) == 2
+  line = _one_error_line(capsys.readouterr().err, 'track')
+  assert f'{path}: results: sample token {token!r} appears more than once' in line
+
+
+# ----------------------------------------------------------------------------- cftrack import
+@pytest.fixture(scope='module')
+def small_net():
+  """(config, flattened variable shapes, random values: variances >= 0) of the 'conv' network
+  (tests/test_import_weights.py's layout helpers; nothing is compiled)."""
+  from flax import traverse_util  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  cfg = tiw._small_config()  # pylint: disable=protected-access
+  shapes = traverse_util.flatten_dict(network.variable_shapes(cfg), sep='/')
+  rng = np.random.default_rng(0)
+  values = {k: rng.standard_normal(s.shape).astype(np.float32) for k, s in shapes.items()}
+  values.update({k: np.abs(v) for k, v in values.items() if k.endswith('/var')})
+  return cfg, shapes, values
+
+
+def _zero_init(shapes) -> dict:
+  return {k: np.zeros(s.shape, s.dtype) for k, s in shapes.items()}
+
+
+@pytest.mark.parametrize('case', ['foreign', 'empty', 'heads only'])
+def test_import_refuses_a_file_that_fills_little_of_the_network(small_net, case):
+  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  cfg, shapes, values = small_net
+  sd = {'foreign': {'encoder.layer1.weight': np.ones((4, 4), np.float32)}, 'empty': {},
+        'heads only': tiw.centerfusion_dict(values, drop=('base.', 'dla_up.', 'ida_up.'))}[case]
+  why = {'foreign': "none of its 1 tensors matches an array of this network (e.g. "
+                    "encoder.layer1.weight)",
+         'empty': 'its state dict is empty', 'heads only': 'arrays from its'}[case]
+  with pytest.raises(import_weights.WeightsError) as e:
+    import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth')
+  msg = str(e.value)
+  assert msg.startswith('x.pth: fills ') and why in msg, msg
+  assert f'less than the {import_weights.MIN_SHARE:.0%} required' in msg and \
+      '--allow-partial' in msg
+  _, report = import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth',
+                                     allow_partial=True)
+  assert len(report.new) == len(shapes) - len(report.loaded)
+
+
+@pytest.mark.parametrize('key,bad,message', [
+    ('hm.0.weight', float('nan'), 'hm.0.weight holds 1 non-finite value(s)'),
+    ('base.level0.1.weight', float('inf'), 'base.level0.1.weight holds 1 non-finite value(s)'),
+    ('base.base_layer.1.running_var', -1.0,
+     'base.base_layer.1.running_var (a BatchNorm running_var) holds 1 negative value(s), the '
+     'least -1'),
+])
+def test_import_refuses_non_finite_weights_and_negative_variances(small_net, key, bad, message):
+  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  cfg, shapes, values = small_net
+  sd = tiw.centerfusion_dict(values)
+  sd[key] = sd[key].copy()
+  sd[key].reshape(-1)[3] = bad
+  with pytest.raises(import_weights.WeightsError, match=re.escape(f'x.pth: {message}')):
+    import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth', allow_partial=True)
+
+
+def _import_argv(pth, out, *flags) -> list[str]:
+  return ['import', '--checkpoint', str(pth), '--config',
+          str(ROOT / 'configs' / 'synthetic_small.py'), '--out', str(out), *flags]
+
+
+def test_cli_import_refuses_a_foreign_file_unless_allow_partial(tmp_path, capsys, monkeypatch):
+  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  pth = tmp_path / 'other.pth'
+  tiw.save_zip(pth, {'state_dict': tiw.torch_state_dict({'encoder.w': np.ones(3, np.float32)},
+                                                        keys='zip')})
+  out = tmp_path / 'W'
+  assert cli.main(_import_argv(pth, out)) == 2
+  line = _one_error_line(capsys.readouterr().err, 'import')
+  assert 'other.pth: fills 0 of the network' in line and 'none of its 1 tensors' in line
+  assert not out.exists() and list(tmp_path.iterdir()) == [pth]   # nothing left behind
+  with pytest.raises(SystemExit):
+    cli.main(['import', '--help'])
+  assert "less than 50% of the network's" in ' '.join(capsys.readouterr().out.split())
+  assert import_weights.MIN_SHARE == 0.5   # the share the help states
+
+  class Report:
+    def summary(self):
+      return 'imported'
+
+  seen = {}
+  monkeypatch.setattr(import_weights, 'import_checkpoint',
+                      lambda *a, allow_partial=False, **k: seen.update(allow=allow_partial)
+                      or Report())
+  assert cli.main(_import_argv(pth, out, '--allow-partial')) == 0   # the flag reaches it
+  assert seen == {'allow': True}
+
+
+def test_cli_import_checks_that_out_is_writable_before_the_work(tmp_path, capsys):
+  out = pathlib.Path('/proc') / 'cftrack-test' / 'W'   # no folder can be made there, even as root
+  assert cli.main(_import_argv(tmp_path / 'absent.pth', out)) == 2
+  line = _one_error_line(capsys.readouterr().err, 'import')
+  assert line.startswith(f'cftrack import: error: --out {out}: cannot create a folder in /proc')
+  # (the missing checkpoint was never opened: the folder is checked first)
+
+
+# ----------------------------------------------------------------------------- the reader
+def test_reader_fuzzed_files_fail_only_with_its_own_error(tmp_path):
+  """Cut and bit-flipped copies of test_import_weights' sample checkpoints (both formats), with
+  a fixed seed: each one loads or raises TorchFileError naming the file, nothing else (the
+  first reader let MemoryError, OverflowError, NotImplementedError, zlib.error ... through)."""
+  from cftrack_jax import torch_file  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  sources = {}
+  for fmt, saver in tiw.SAVERS.items():
+    saver(tmp_path / f'{fmt}.pth', tiw._sample_object(fmt))  # pylint: disable=protected-access
+    sources[fmt] = (tmp_path / f'{fmt}.pth').read_bytes()
+  rng = np.random.default_rng(22)
+  path = tmp_path / 'fuzzed.pth'
+  outcomes = {'loaded': 0, 'refused': 0}
+  for i in range(600):
+    raw = bytearray(sources[('zip', 'legacy')[i % 2]])
+    if i % 3 == 0:
+      raw = raw[:rng.integers(len(raw))]
+    else:
+      for j in rng.integers(len(raw), size=rng.choice([1, 2, 3, 8])):
+        raw[j] ^= 1 << int(rng.integers(8))
+    path.write_bytes(bytes(raw))
+    try:
+      torch_file.load(path)
+      outcomes['loaded'] += 1
+    except torch_file.TorchFileError as e:
+      assert str(e).startswith(f'{path}: ') and '\n' not in str(e), (i, str(e))
+      outcomes['refused'] += 1
+  assert outcomes['refused'] > 400, outcomes
+
+
+def test_reader_refuses_a_view_larger_than_its_storage_before_allocating(tmp_path):
+  from cftrack_jax import torch_file  # pylint: disable=g-import-not-at-top
+  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
+  cases = {   # (shape, stride, offset) over a storage of 4 elements
+      'huge': ((100000, 100000), (0, 0), 0,
+               '10000000000 elements, more than its storage 0 holds (4)'),
+      'past': ((3,), (1,), 2, 'reads past its storage 0 of 4 elements'),
+      'negative': ((2,), (-1,), 3, 'negative size, stride or offset'),
+  }
+  for name, (shape, stride, offset, why) in cases.items():
+    for fmt, saver in tiw.SAVERS.items():
+      path = tmp_path / f'{name}_{fmt}.pth'
+      storage = tiw.Storage(np.zeros(4, np.float32), '0')
+      saver(path, {'x': tiw.tensor(storage, offset, shape, stride)})
+      with pytest.raises(torch_file.TorchFileError, match=re.escape(why)) as e:
+        torch_file.load(path)
+      assert str(e.value).startswith(f'{path}: '), e.value
+
+
+# ----------------------------------------------------------------------------- a run's config
+@pytest.mark.parametrize('content,why', [
+    ('{"data": {"cameras": ["CAM_FRONT"]}, "model": {', 'not valid JSON'),
+    ('[]', "a JSON list, not the object of a run's config"),
+    ('"x"', "a JSON str, not the object of a run's config"),
+    ('{"seed": 0}', "not a run's config: no data, model, track section(s)"),
+])
+def test_track_checkpoint_with_a_broken_config_json_names_the_file(real_root, tmp_path, capsys,
+                                                                   content, why):
+  workdir = tmp_path / 'W'
+  workdir.mkdir()
+  (workdir / 'config.json').write_text(content)
+  argv = ['track', '--checkpoint', str(workdir), '--dataroot', str(real_root), '--out',
+          str(tmp_path / 'tracked')]
+  assert cli.main(argv) == 2
+  line = _one_error_line(capsys.readouterr().err, 'track')
+  assert f'{workdir / "config.json"}: {why}' in line, line
+
+
+# ----------------------------------------------------------------------------- Ctrl-C
+_INTERRUPTED = 'cftrack track: interrupted'
+
+
+def _interrupt_run(argv, env=None, when=None, delay_s=0.0, timeout_s=120.0):
+  """Runs argv in its own session and sends SIGINT to its process group (as a terminal's
+  Ctrl-C) `delay_s` after the first stderr line containing `when` (None: after the start).
+  Returns (exit status, seconds from the signal to the exit, stderr)."""
+  proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT,
+                          env={**os.environ, **(env or {})}, start_new_session=True)
+  lines, seen = [], threading.Event()
+
+  def read():
+    for raw in proc.stderr:
+      lines.append(raw.decode(errors='replace'))
+      if when is None or when in lines[-1]:
+        seen.set()
+
+  reader = threading.Thread(target=read, daemon=True)
+  reader.start()
+  try:
+    if when is None:
+      seen.set()
+    assert seen.wait(timeout_s), ''.join(lines)[-3000:]
+    time.sleep(delay_s)
+    os.killpg(proc.pid, signal.SIGINT)
+    sent = time.monotonic()
+    proc.wait(timeout=60)
+    after_s = time.monotonic() - sent
+  finally:
+    if proc.poll() is None:
+      os.killpg(proc.pid, signal.SIGKILL)
+  reader.join(10)
+  return proc.returncode, after_s, ''.join(lines)
+
+
+def _ours(err: str) -> list[str]:
+  """stderr without JAX's compile log (JAX_LOG_COMPILES) lines."""
+  return [line for line in err.splitlines() if line and not line.startswith('WARNING:jax')]
+
+
+def test_ctrl_c_stops_track_early_and_during_compilation(synth_root, small_cfg_factory,
+                                                         tmp_path):
+  """One SIGINT while importing / reading (2 s in: before the fix JAX's gc callback swallowed
+  it and the run went on) and one as XLA compiles the tracker (before: a traceback, then a
+  segfault, exit 139): exit 130 within a few seconds, the one line, no traceback, no --out."""
+  cache = small_cfg_factory().cache_dir
+  for name, when, delay in (('early', None, 2.0),
+                            ('compiling', 'MLIR module conversion jit(track_scenes)', 0.0)):
+    out = tmp_path / name
+    argv = [sys.executable, '-m', 'cftrack_jax.cli',
+            *_track_gt_argv(synth_root, out, f'--config.cache_dir={cache}')]
+    code, after_s, err = _interrupt_run(argv, {'JAX_LOG_COMPILES': '1'}, when, delay)
+    assert code == 130, (name, code, err[-3000:])
+    assert _ours(err) == [_INTERRUPTED], (name, err[-3000:])
+    assert 'Traceback' not in err and after_s < interrupts.GRACE_S + 3, (name, after_s)
+    assert not out.exists(), name
+
+
+_SCRIPT = '''
+import ctypes, gc, sys, time
+from cftrack_jax import interrupts
+mode = sys.argv[1]
+if mode == 'gc':   # most of the time in a gc callback, where an exception is dropped
+  gc.callbacks.append(lambda phase, info: time.sleep(0.3))
+handler = interrupts.Interrupts('test', install=True, grace_s=float(sys.argv[2]))
+with handler:
+  try:
+    print('ready', file=sys.stderr, flush=True)
+    if mode == 'gc':
+      while True:
+        gc.collect()
+        time.sleep(0.1)
+    else:          # stuck in C with the GIL released, as in a long XLA call: no handler runs
+      libc = ctypes.CDLL(None)
+      mutex = ctypes.create_string_buffer(64)
+      libc.pthread_mutex_lock(mutex)
+      libc.pthread_mutex_lock(mutex)
+  except KeyboardInterrupt:
+    handler.interrupted()
+'''
+
+
+@pytest.mark.parametrize('mode,grace_s', [('gc', 10.0), ('stuck', 1.0)])
+def test_ctrl_c_is_not_swallowed_and_ends_a_stuck_process(tmp_path, mode, grace_s):
+  """A press that lands in a gc callback is raised again outside it (well within the grace
+  period, so by the main thread); a main thread stuck in C is ended by the watchdog when the
+  grace period is over."""
+  script = tmp_path / 'script.py'
+  script.write_text(_SCRIPT)
+  code, after_s, err = _interrupt_run([sys.executable, str(script), mode, str(grace_s)],
+                                      {'PYTHONPATH': str(ROOT)}, when='ready')
+  assert code == 130 and err.splitlines() == ['ready', 'cftrack test: interrupted'], err
+  if mode == 'gc':
+    assert after_s < 3.0, after_s
+  else:
+    assert grace_s - 0.2 < after_s < grace_s + 3.0, after_s
+
+
+def test_interrupted_command_leaves_no_half_written_out(tmp_path, capsys, monkeypatch):
+  """In-process (the KeyboardInterrupt comes back to the caller): what the command wrote into
+  --out is removed, a folder it made entirely; files that were there before and that it left
+  alone stay."""
+  from eval import track  # pylint: disable=g-import-not-at-top
+  out = tmp_path / 'out'
+
+  def interrupted_run(args):
+    pathlib.Path(args.out).mkdir(exist_ok=True)
+    (pathlib.Path(args.out) / 'tracking_results.json').write_text('{"par')
+    (pathlib.Path(args.out) / 'plots').mkdir()
+    raise KeyboardInterrupt
+
+  monkeypatch.setattr(track, 'run', interrupted_run)
+  argv = ['track', '--detections', 'gt', '--dataroot', 'D', '--out', str(out)]
+  with pytest.raises(KeyboardInterrupt):
+    cli.main(argv)
+  assert capsys.readouterr().err == f'{_INTERRUPTED}\n' and not out.exists()
+
+  out.mkdir()   # a folder of an earlier run
+  (out / 'notes.txt').write_text('mine')
+  (out / 'tracking_results.json').write_text('{"old": 1}')
+  os.utime(out / 'tracking_results.json', ns=(0, 0))
+  with pytest.raises(KeyboardInterrupt):
+    cli.main(argv)
+  assert sorted(p.name for p in out.iterdir()) == ['notes.txt']   # rewritten and new: gone
+  assert interrupts.GUARDED == ('synth', 'track', 'viz', 'import')
+
+
+def test_unsafe_frames_are_gc_callbacks_and_finalizers():
+  import gc  # pylint: disable=g-import-not-at-top
+  seen = []
+
+  def callback(phase, info):
+    del phase, info
+    seen.append(interrupts.unsafe_frame(sys._getframe()))  # pylint: disable=protected-access
+
+  class Finalized:
+    def __del__(self):
+      seen.append(interrupts.unsafe_frame(sys._getframe()))  # pylint: disable=protected-access
+
+  gc.callbacks.append(callback)
+  try:
+    gc.collect()
+  finally:
+    gc.callbacks.remove(callback)
+  Finalized()
+  assert seen and all(seen)
+  assert not interrupts.unsafe_frame(sys._getframe())  # pylint: disable=protected-access
+
+
+# ----------------------------------------------------------------------------- convert: sizes
+def test_bad_size_of_an_annotation_no_camera_sees_is_refused(broken_root, real_nusc, tmp_path,
+                                                             capsys):
+  """The README's rule holds for every annotation of a converted sample, not only for the
+  boxes a tracked camera sees."""
+  sample = _first_sample(real_nusc)
+  _, boxes, _ = real_nusc.get_sample_data(sample['data'][CAM], box_vis_level=BoxVisibility.ANY)
+  seen = {b.token for b in boxes}
+  token = next(t for t in sample['anns'] if t not in seen)   # behind or beside CAM_FRONT
+  root = broken_root(('sample_annotation',))
+  table = root / 'v1.0-mini' / 'sample_annotation.json'
+  anns = json.loads(table.read_text())
+  bad = next(a for a in anns if a['token'] == token)
+  bad['size'] = [bad['size'][0], 0.0, bad['size'][2]]
+  table.write_text(json.dumps(anns))
+  code, _, err = _convert_cli(root, tmp_path, capsys)
+  line = _one_error_line(err, 'convert')
+  assert code == 2
+  assert f"sample_annotation.json: sample_annotation[{token!r}].size: {bad['size']!r}" in line
+  assert not list((tmp_path / 'out').rglob('*.npz'))
+  readme = (ROOT / 'README.md').read_text()
+  assert 'an annotation of a converted sample whose `size` is not three positive numbers' in \
+      ' '.join(readme.split())

@@ -360,6 +360,7 @@ def trees():
     cfg = _small_config(node)
     shapes = traverse_util.flatten_dict(network.variable_shapes(cfg), sep='/')
     values = {k: rng.standard_normal(s.shape).astype(np.float32) for k, s in shapes.items()}
+    values.update({k: np.abs(v) for k, v in values.items() if k.endswith('/var')})  # >= 0
     out[node] = (cfg, shapes, values)
   return out
 

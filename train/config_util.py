@@ -4,8 +4,11 @@ A config file is a Python module with `get_config() -> ml_collections.ConfigDict
 name a (nested) existing key and are parsed against the type of the value already there, so
 `--config.train.lr_steps=40,55` gives the tuple (40, 55), `--config.model.pre_hm=false` the bool
 False and `--config.learning_rate=1e-4` a float; a key that does not exist, or a value that does
-not parse as the existing type, is a `ConfigError` naming both. The resolved config is written to
-the workdir as `config.json` so every run records exactly what it ran.
+not parse as the existing type, is a `ConfigError` naming both; so is a value that `check_values`
+refuses (VALUE_CHECKS: data.cameras empty or with a camera twice, loss.clip_frames 1 or
+negative), whether it comes from the file or an override. The resolved config is written to
+the workdir as `config.json` so every run records exactly what it ran; `read_run_config` reads
+it back, naming the file when it is broken.
 """
 
 from __future__ import annotations
@@ -136,7 +139,80 @@ def apply_overrides(cfg: ml_collections.ConfigDict,
       raise ConfigError(f'override {item!r} is not of the form --config.key=value')
     key, text = body.split('=', 1)
     set_override(cfg, key.strip(), text)
+  check_values(cfg)
   return cfg
+
+
+def _cameras_problem(value: Any) -> str | None:
+  if not isinstance(value, (tuple, list)) or not value:
+    return 'must name at least one camera channel (e.g. CAM_FRONT or CAM_FRONT,CAM_BACK)'
+  bad = next((c for c in value if not isinstance(c, str) or not c), None)
+  if bad is not None:
+    return f'{bad!r} is not a camera channel name'
+  twice = next((c for i, c in enumerate(value) if c in value[:i]), None)
+  if twice is not None:
+    return f'{twice!r} appears {list(value).count(twice)} times; list each camera once'
+  return None
+
+
+def _clip_frames_problem(value: Any) -> str | None:
+  if isinstance(value, int) and not isinstance(value, bool) and (value == 0 or value >= 2):
+    return None
+  return ('must be 0 (the frame-pair loss) or an integer >= 2 (frames per training clip; one '
+          'frame is no clip)')
+
+
+# Keys whose value is checked wherever a config enters (apply_overrides): dotted key -> the
+# problem of a value (None: fine). A config without the key (e.g. a toy task's) is not checked.
+VALUE_CHECKS = {'data.cameras': _cameras_problem, 'loss.clip_frames': _clip_frames_problem}
+
+
+def check_values(cfg: ml_collections.ConfigDict) -> None:
+  """Raises ConfigError, quoting the key and the value, for a VALUE_CHECKS key of `cfg` whose
+  value is not allowed: data.cameras empty or naming a camera twice (each frame would be run
+  once per copy), loss.clip_frames 1 or negative (it would train as the pair loss)."""
+  for key, problem in VALUE_CHECKS.items():
+    section, leaf = key.split('.')
+    node = cfg.get(section)
+    if not isinstance(node, (ml_collections.ConfigDict, dict)) or leaf not in node:
+      continue
+    why = problem(node[leaf])
+    if why:
+      raise ConfigError(f'config key {key} = {node[leaf]!r}: {why}')
+
+
+def longest_scene(dataroot: str | os.PathLike, version: str, split: str | None) -> int | None:
+  """The most samples (key frames) of any scene of `split` ('' / 'all': every scene) in the
+  dataroot's scene table, or None when the table cannot be read or holds no scene of the split
+  (the data reader then says why)."""
+  path = pathlib.Path(dataroot) / version / 'scene.json'
+  try:
+    scenes = json.loads(path.read_text())
+    names = None
+    if split not in (None, '', 'all'):
+      from nuscenes.utils import splits  # pylint: disable=g-import-not-at-top (heavy)
+      names = set(splits.create_splits_scenes().get(split, ()))
+    lengths = [int(s['nbr_samples']) for s in scenes if names is None or s['name'] in names]
+  except (OSError, ValueError, TypeError, KeyError, AttributeError):
+    return None
+  return max(lengths) if lengths else None
+
+
+def check_clip_frames(cfg: ml_collections.ConfigDict) -> None:
+  """Raises ConfigError naming loss.clip_frames and the longest scene when no scene of the
+  training split (data.train_split of cfg.dataroot) holds clip_frames samples: the training
+  stream would have no clip at all. A config without clips (or without a dataroot) passes."""
+  clip = (cfg.get('loss') or {}).get('clip_frames', 0)
+  data = cfg.get('data') or {}
+  if not isinstance(clip, int) or clip < 2 or not cfg.get('dataroot'):
+    return
+  split = data.get('train_split')
+  longest = longest_scene(cfg.dataroot, cfg.get('version', 'v1.0-mini'), split)
+  if longest is not None and longest < clip:
+    raise ConfigError(
+        f'config key loss.clip_frames = {clip}: longer than every scene of data.train_split '
+        f'{split!r} in {cfg.dataroot} (the longest has {longest} samples); a clip is '
+        f'clip_frames consecutive frames of one scene: use at most {longest}')
 
 
 # Run-length keys of a training config: key -> (smallest value allowed, what the value means).
@@ -146,12 +222,15 @@ _RUN_KEYS = {'batch_size': (1, 'the global batch, in examples'),
 
 def check_run_config(cfg: ml_collections.ConfigDict) -> None:
   """Raises ConfigError, quoting the key and the value, unless batch_size is an integer >= 1
-  and total_steps an integer >= 0."""
+  and total_steps an integer >= 0, the VALUE_CHECKS keys hold allowed values and a training
+  clip (loss.clip_frames) fits the longest scene of the training split (check_clip_frames)."""
   for key, (least, meaning) in _RUN_KEYS.items():
     value = cfg.get(key)
     if isinstance(value, bool) or not isinstance(value, int) or value < least:
       raise ConfigError(f'config key {key} = {value!r}: must be an integer >= {least} '
                         f'({meaning})')
+  check_values(cfg)
+  check_clip_frames(cfg)
 
 
 def check_workdir(workdir: str | os.PathLike) -> None:
@@ -239,6 +318,37 @@ def parse_train_argv(argv: Sequence[str]) -> TrainArgs:
                         'or --config.key=value)')
   flags.overrides = rest
   return train_args(flags)
+
+
+# The sections every resolved config of a run holds (config.json of a train workdir or import).
+RUN_SECTIONS = ('data', 'model', 'track')
+
+
+def read_run_config(path: str | os.PathLike) -> ml_collections.ConfigDict:
+  """The resolved config a run wrote (`write_config`'s config.json) as a ConfigDict.
+
+  Raises ConfigError naming the file when it cannot be read, is not valid JSON (e.g. cut
+  short), is not a JSON object, or lacks a section of RUN_SECTIONS.
+  """
+  path = pathlib.Path(path)
+  try:
+    data = json.loads(path.read_text())
+  except OSError as e:
+    raise ConfigError(f'{path}: cannot read: {e.strerror}') from None
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise ConfigError(f'{path}: not valid JSON ({e}): a truncated or corrupt run config') \
+        from None
+  if not isinstance(data, dict):
+    raise ConfigError(f'{path}: a JSON {type(data).__name__}, not the object of a run\'s '
+                      'config (cftrack train and cftrack import write one)')
+  missing = [k for k in RUN_SECTIONS if not isinstance(data.get(k), dict)]
+  if missing:
+    raise ConfigError(f'{path}: not a run\'s config: no {", ".join(missing)} section(s) '
+                      f'(it has {sorted(data)[:8]})')
+  try:
+    return ml_collections.ConfigDict(data)
+  except (TypeError, ValueError, AttributeError) as e:
+    raise ConfigError(f'{path}: not a run\'s config ({e})') from None
 
 
 def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike) -> pathlib.Path:

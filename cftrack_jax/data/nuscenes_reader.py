@@ -359,10 +359,14 @@ def pad_boxes(fields: dict, max_objs: int) -> tuple[types.Boxes, int]:
 def boxes_in_camera(nusc, sample: dict, camera: str, calib: np.ndarray, size: tuple[int, int],
                     cam_to_global: np.ndarray, track_ids: dict, opts: ReaderOptions
                     ) -> tuple[types.Boxes, dict]:
-  """Ground-truth boxes of the 10 detection classes in the camera frame (docs/reference.md §1.1)."""
+  """Ground-truth boxes of the 10 detection classes in the camera frame (docs/reference.md §1.1).
+
+  Every annotation of the sample is checked first (`check_annotation`), the ones no camera
+  sees too: a converted sample holds no annotation of a bad size, whichever cameras it has.
+  """
+  for token in sample['anns']:
+    check_annotation(nusc, nusc.get('sample_annotation', token))
   _, boxes, _ = nusc.get_sample_data(sample['data'][camera], box_vis_level=BoxVisibility.ANY)
-  for box in boxes:
-    check_annotation(nusc, nusc.get('sample_annotation', box.token))
   rows = []
   for box in boxes:
     ann = nusc.get('sample_annotation', box.token)
