@@ -62,6 +62,7 @@ _ERRORS = (
     ('eval.bench.suite', 'BenchError'),
     ('cftrack_jax.import_weights', 'WeightsError'),
     ('cftrack_jax.torch_file', 'TorchFileError'),
+    ('eval.demo', 'DemoError'),
 )
 
 
@@ -138,13 +139,18 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 def _add_demo(p: argparse.ArgumentParser) -> None:
   p.add_argument('--workdir', default='runs/demo', help='the run folder (default runs/demo)')
+  p.add_argument('--train', action='store_true',
+                 help='train configs/synthetic_small.py from scratch (within --minutes) instead '
+                 'of tracking with the committed reference checkpoint')
   p.add_argument('--minutes', type=float, default=9.0,
-                 help='training time budget in minutes (default 9)')
-  p.add_argument('--dataroot', help='use this nuScenes dataroot instead of synthetic data')
+                 help='with --train: the training time budget in minutes (default 9)')
+  p.add_argument('--dataroot', help='use this nuScenes dataroot instead of synthetic data '
+                 '(trains: the reference checkpoint is for the synthetic world)')
   p.add_argument('--version', default='v1.0-mini')
-  p.add_argument('--world', default='default', choices=('default', 'demo'),
+  p.add_argument('--world', default=None, choices=('default', 'demo'),
                  help="the synthetic world's preset: 'default' (cftrack synth's) or 'demo' "
-                 '(nearer, sparser, a radar that sees more; written to WORKDIR/data_demo)')
+                 '(nearer, sparser, a radar that sees more; written to WORKDIR/data_demo); '
+                 "default: the reference checkpoint's, 'default' with --train")
 
 
 def _add_viz(p: argparse.ArgumentParser) -> None:
@@ -278,6 +284,10 @@ def _add_study(p: argparse.ArgumentParser) -> None:
                  'for the others)')
   q.add_argument('--dataroot', default=None,
                  help='train and score on this synthetic world instead (mini_train, mini_val)')
+  q.add_argument('--export-reference', metavar='COMMIT', default=None,
+                 help="then write the run's final variables and curve as the demo's reference "
+                 'checkpoint (cftrack_jax/assets/demo_reference), recording COMMIT, the commit '
+                 'the run trained at')
 
   q = studies['radar-depth']
   q.add_argument('--checkpoint', required=True, help='a training run folder (cftrack train)')

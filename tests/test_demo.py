@@ -76,8 +76,24 @@ def test_demo_end_to_end(synth_root, tmp_path, monkeypatch):
   assert set(results['results']) < tokens and len(results['results']) == 6   # scenes of 4 and 2
   assert sorted(str(p) for p in (work / 'cache').rglob('*')) == before   # the demo's, untouched
 
+  # The run exported as a reference checkpoint: the demo without --train tracks with it, from its
+  # own run folder, exactly as the trained run did.
+  curve = dict(preset='default', overrides=[], rows=[])
+  prov = demo.export_reference(work, curve, 'the test', 'HEAD', ref_dir=tmp_path / 'ref')
+  assert prov['steps'] == 4 and demo.reference(tmp_path / 'ref')[1] == prov
+  ref_out = demo.demo(tmp_path / 'demo_ref', dataroot=str(synth_root), overrides=CI_OVERRIDES,
+                      train=False, ref_dir=tmp_path / 'ref')
+  ref_work = tmp_path / 'demo_ref'
+  assert not (ref_work / 'train').exists() and (ref_work / 'reference' / 'config.json').exists()
+  assert ((ref_work / 'results' / 'tracking_results.json').read_bytes() ==
+          (work / 'results' / 'tracking_results.json').read_bytes())
+  text = demo.summary(ref_out)
+  assert 'the reference checkpoint' in text and '4 steps' in text and 'loss curve' not in text
 
+
+@pytest.mark.slow
 def test_demo_curve_scores_every_checkpoint(synth_root, tmp_path):
+  """The study behind the demo's reference (a training run and two scored checkpoints: slow)."""
   overrides = tuple(o[len('--config.'):] for o in CI_OVERRIDES if 'checkpoint_every' not in o)
   rows = demo_curve.curve(tmp_path, 'tiny', steps=4, every=2, dataroot=str(synth_root),
                           overrides=overrides + ('train.log_every=1',))
@@ -94,15 +110,66 @@ def test_demo_curve_scores_every_checkpoint(synth_root, tmp_path):
                                                       jax.tree.leaves(last)))
   with pytest.raises(ckpt_lib.CheckpointError, match=r'no checkpoint of step 7; it has steps'):
     track_lib.load_variables(str(tmp_path / 'tiny' / 'train'), step=7)
+  # A rerun scores nothing again: the rows of curve.json are kept.
+  (tmp_path / 'tiny' / 'results_2').rename(tmp_path / 'tiny' / 'results_2_first')
+  again = demo_curve.curve(tmp_path, 'tiny', steps=4, every=2, dataroot=str(synth_root),
+                           overrides=overrides + ('train.log_every=1',))
+  assert again == rows and not (tmp_path / 'tiny' / 'results_2').exists()
 
 
 def test_demo_world_flag():
-  """`make demo` keeps the default world; `cftrack demo --world demo` asks for the preset, and
-  `cftrack study demo-curve --preset demo` scores on it."""
+  """`make demo` tracks with the reference on the reference's world (`--train`: trains on the
+  default world); `cftrack demo --world demo` asks for the preset, and `cftrack study
+  demo-curve --preset demo` scores on it."""
   assert demo.WORLD == 'default'
   parser = cli.build_parser()
-  assert parser.parse_args(['demo']).world == 'default'
+  args = parser.parse_args(['demo'])
+  assert args.world is None and not args.train
+  assert parser.parse_args(['demo', '--train']).train
   assert parser.parse_args(['demo', '--world', 'demo']).world == 'demo'
   args = parser.parse_args(['study', 'demo-curve', '--name', 'x', '--preset', 'demo'])
   assert args.preset == 'demo' and args.dataroot is None
   assert demo.preset_suffix('default') == '' and demo.preset_suffix('demo') == '_demo'
+
+
+# ----------------------------------------------------------------------------- the reference
+def test_the_reference_checkpoint_matches_its_provenance_and_detects(tmp_path):
+  """The committed reference (cftrack_jax/assets/demo_reference) loads, matches the sha256 its
+  provenance records, is float32 and small, and detects objects of one frame of a freshly
+  written world of its preset: its confident detections lie on true objects of their class."""
+  import shutil  # pylint: disable=g-import-not-at-top
+  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax import inference  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.data import pipeline  # pylint: disable=g-import-not-at-top
+  from train import config_util  # pylint: disable=g-import-not-at-top
+  variables, prov = demo.reference()
+  assert (demo.REFERENCE_DIR / 'variables.npz').stat().st_size <= demo.REFERENCE_MAX_BYTES
+  assert all(v.dtype == np.float32 for v in jax.tree.leaves(variables))
+  assert set(variables) == {'params', 'batch_stats'}
+  assert {'command', 'commit', 'steps', 'train_minutes', 'curve'} <= set(prov)
+  # An altered copy is refused, naming the file.
+  bad = tmp_path / 'bad'
+  shutil.copytree(demo.REFERENCE_DIR, bad)
+  raw = bytearray((bad / 'variables.npz').read_bytes())
+  raw[len(raw) // 2] ^= 1
+  (bad / 'variables.npz').write_bytes(bytes(raw))
+  with pytest.raises(demo.DemoError, match='variables.npz: sha256'):
+    demo.reference(bad)
+
+  root = synth.write_dataset(tmp_path / 'world', scenes=2, samples_per_scene=3,
+                             preset=prov['preset'], seed=7)
+  cfg = config_util.apply_overrides(synthetic_small.get_config(),
+                                    [f'--config.{o}' for o in prov['overrides']])
+  [seq] = pipeline.load_sequences(root, 'v1.0-mini', 'mini_val', ('CAM_FRONT',), cfg)
+  frame = jax.tree.map(lambda x: x[1], seq.frames)
+  boxes = jax.tree.map(lambda x: np.asarray(x[1]), seq.boxes)
+  pre_hm = np.zeros(frame.image.shape[:2] + (1,), np.float32)
+  dets, _ = jax.jit(inference.make_detect_fn(cfg))(variables, frame, pre_hm, frame.pre_image,
+                                                   None)
+  keep = np.asarray(dets.valid) & (np.asarray(dets.score) > cfg.track.new_thresh)
+  true = np.asarray(boxes.center)[boxes.mask]           # full-res px
+  hits = 0
+  for c, k in zip(np.asarray(dets.center)[keep], np.asarray(dets.cls)[keep]):
+    d = np.linalg.norm(true - c, axis=-1)
+    hits += bool(((d < 32) & (np.asarray(boxes.cls)[boxes.mask] == k)).any())
+  assert keep.sum() > 0 and hits >= max(1, keep.sum() // 2), (keep.sum(), hits)

@@ -348,7 +348,11 @@ def _cftrack_run(cfg, workdir):
   return metrics.read_jsonl(pathlib.Path(workdir) / 'metrics.jsonl')['train']
 
 
+@pytest.mark.slow
 def test_cftrack_training_counts_boxes_beyond_max_objs(small_cfg_factory, tmp_path, capsys):
+  """The CFTrack task end to end (a cache converted for max_objs 2, one more compile of the
+  step: slow; test_data_counts_are_logged_and_warned_about and test_convert's counts cover its
+  parts in the default run)."""
   cfg = small_cfg_factory()
   cfg.data.max_objs = 2                     # the synthetic world has ~20 boxes per frame
   cfg.cache_dir = str(tmp_path / 'cache')   # converted for this max_objs by the task

@@ -12,7 +12,9 @@ into WORKDIR/NAME/curve.json (and a line per checkpoint on stdout). The learning
 2/3 of S (the config's lr_steps), so a curve shows the whole schedule of an S-step run, not the
 early part of a longer one. The world is written once into WORKDIR/world and shared by every
 curve, as the demo's (10 scenes of about 20 key frames, CAM_FRONT, seed 0). A rerun resumes the
-training and re-scores every checkpoint. `--preset demo` uses the demo preset's world instead
+training and scores only the checkpoints that curve.json does not hold yet. `--export-reference
+COMMIT` then writes the final variables as the demo's reference checkpoint (eval/demo.py).
+`--preset demo` uses the demo preset's world instead
 (WORKDIR/world_demo and WORKDIR/cache_demo, synth_world.PRESETS['demo']); `--dataroot D` any
 synthetic world. These are the runs behind the README's demo section.
 """
@@ -110,21 +112,43 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
   trainer.train(cfg, run / 'train', cftrack_task.make_task(cfg))
   minutes = train_minutes(run / 'train' / 'metrics.jsonl', cfg.batch_size)
   nusc = nuscenes_reader.load_nuscenes(VERSION, data)
+  head = dict(name=name, steps=steps, every=every, overrides=list(overrides), preset=preset,
+              dataroot=str(data))
+  path = run / 'curve.json'
+  done = {}   # the rows an earlier call scored with the same set-up: kept, not scored again
+  if path.exists():
+    old = json.loads(path.read_text())
+    if {k: old.get(k) for k in head} == head:
+      done = {r['step']: r for r in old['rows']}
   rows = []
   for step in range(every, steps + 1, every):
     logged = [s for s in minutes if s <= step]
-    row = dict(step=step, train_minutes=minutes[max(logged)] if logged else None,
-               **_score(cfg, run, step, data, nusc))
+    row = done.get(step) or dict(step=step,
+                                 train_minutes=minutes[max(logged)] if logged else None,
+                                 **_score(cfg, run, step, data, nusc))
     rows.append(row)
     print('[demo-curve]', json.dumps(row), flush=True)
-  (run / 'curve.json').write_text(json.dumps(dict(name=name, steps=steps, every=every,
-                                                  overrides=list(overrides), preset=preset,
-                                                  dataroot=str(data), rows=rows),
-                                             indent=1) + '\n')
+    path.write_text(json.dumps(dict(head, rows=rows), indent=1) + '\n')
   return rows
+
+
+def export(workdir, name: str, commit: str, command: str) -> dict:
+  """The run WORKDIR/NAME's final variables and curve as the demo's reference checkpoint
+  (eval/demo.py export_reference); commit: the commit the run's code was at."""
+  from eval import demo  # pylint: disable=g-import-not-at-top
+  run = pathlib.Path(workdir) / name
+  curve_json = json.loads((run / 'curve.json').read_text())
+  return demo.export_reference(run, curve_json, command, commit)
 
 
 def run(args: argparse.Namespace) -> int:
   curve(args.workdir, args.name, args.steps, args.every, tuple(args.override),
         dataroot=args.dataroot, preset=args.preset)
+  if args.export_reference:
+    command = (f'cftrack study demo-curve --workdir {args.workdir} --name {args.name} '
+               f'--steps {args.steps} --every {args.every} --preset {args.preset}' + ''.join(
+                   f' --override {o}' for o in args.override))
+    prov = export(args.workdir, args.name, args.export_reference, command)
+    print(f"[demo-curve] wrote the demo's reference checkpoint ({prov['bytes']} bytes, "
+          f"sha256 {prov['sha256']}) into cftrack_jax/assets/demo_reference")
   return 0
