@@ -705,6 +705,8 @@ mode = sys.argv[1]
 if mode == 'gc':   # most of the time in a gc callback, where an exception is dropped
   gc.callbacks.append(lambda phase, info: time.sleep(0.3))
 handler = interrupts.Interrupts('test', install=True, grace_s=float(sys.argv[2]))
+libc = ctypes.CDLL(None)
+mutex = ctypes.create_string_buffer(64)
 with handler:
   try:
     print('ready', file=sys.stderr, flush=True)
@@ -713,8 +715,6 @@ with handler:
         gc.collect()
         time.sleep(0.1)
     else:          # stuck in C with the GIL released, as in a long XLA call: no handler runs
-      libc = ctypes.CDLL(None)
-      mutex = ctypes.create_string_buffer(64)
       libc.pthread_mutex_lock(mutex)
       libc.pthread_mutex_lock(mutex)
   except KeyboardInterrupt:
@@ -729,8 +729,10 @@ def test_ctrl_c_is_not_swallowed_and_ends_a_stuck_process(tmp_path, mode, grace_
   grace period is over."""
   script = tmp_path / 'script.py'
   script.write_text(_SCRIPT)
+  # 'stuck': the press comes 0.5 s after 'ready', once the main thread is inside the lock.
   code, after_s, err = _interrupt_run([sys.executable, str(script), mode, str(grace_s)],
-                                      {'PYTHONPATH': str(ROOT)}, when='ready')
+                                      {'PYTHONPATH': str(ROOT)}, when='ready',
+                                      delay_s=0.5 if mode == 'stuck' else 0.0)
   assert code == 130 and err.splitlines() == ['ready', 'cftrack test: interrupted'], err
   if mode == 'gc':
     assert after_s < 3.0, after_s
