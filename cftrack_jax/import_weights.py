@@ -436,7 +436,8 @@ def convert(sd: dict[str, np.ndarray], config, *, fresh: dict | None = None,
 
 # ----------------------------------------------------------------------------------- the run folder
 
-def _sha256(path: pathlib.Path) -> str:
+def sha256(path: pathlib.Path) -> str:
+  """The hex sha256 of a file, read in 1 MiB blocks."""
   h = hashlib.sha256()
   with open(path, 'rb') as f:
     for block in iter(lambda: f.read(1 << 20), b''):
@@ -532,7 +533,7 @@ def _write_run_folder(tmp: pathlib.Path, out: pathlib.Path, src: pathlib.Path, c
     finally:
       ckpt.close()
     record = {'source': str(src), 'source_name': src.name, 'epoch': report.epoch,
-              'sha256': _sha256(src), 'step': 0, **report.to_json()}
+              'sha256': sha256(src), 'step': 0, **report.to_json()}
     (tmp / 'import.json').write_text(json.dumps(record, indent=1) + '\n')
     _check_out(out)    # nobody filled it meanwhile
     if out.is_dir():

@@ -25,7 +25,6 @@ Every step is resumable: rerunning the demo reuses the finished data, cache and 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import pathlib
 import shutil
@@ -69,10 +68,6 @@ class DemoError(ValueError):
   """The demo's reference checkpoint is missing, altered or does not fit its provenance."""
 
 
-def _sha256(path: pathlib.Path) -> str:
-  return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def reference(ref_dir: pathlib.Path = REFERENCE_DIR) -> tuple[dict, dict]:
   """(variables {'params', 'batch_stats'} float32 NumPy, provenance) of the reference checkpoint,
   after checking the file against the sha256 its provenance.json records."""
@@ -82,7 +77,7 @@ def reference(ref_dir: pathlib.Path = REFERENCE_DIR) -> tuple[dict, dict]:
       raise DemoError(f'{p}: the demo reference checkpoint is missing (cftrack demo --train '
                       'trains one from scratch)')
   prov = json.loads(prov_path.read_text())
-  digest = _sha256(path)
+  digest = import_weights.sha256(path)
   if digest != prov.get('sha256'):
     raise DemoError(f'{path}: sha256 {digest} does not match {prov_path} ({prov.get("sha256")}): '
                     'the file was altered or replaced')
@@ -117,7 +112,8 @@ def export_reference(run_dir: str | pathlib.Path, curve: dict, command: str, com
               overrides=curve['overrides'], config='configs/synthetic_small.py',
               world=dict(scenes=SYNTH_SCENES, samples_per_scene=SYNTH_SAMPLES,
                          cameras=['CAM_FRONT'], seed=0, preset=curve['preset']),
-              sha256=_sha256(path), bytes=path.stat().st_size, curve=curve['rows'])
+              sha256=import_weights.sha256(path), bytes=path.stat().st_size,
+              curve=curve['rows'])
   (ref_dir / 'provenance.json').write_text(json.dumps(prov, indent=1) + '\n')
   return prov
 
