@@ -13,57 +13,72 @@ import argparse
 import importlib
 import sys
 
-from cftrack_jax import interrupts
+from cftrack_jax.core import interrupts
 
 # subcommand -> (module whose run(args) does the work, one-line help)
 _COMMANDS = {
     'synth': ('cftrack_jax.data.synth', 'write a synthetic world as a nuScenes dataset'),
     'convert': ('cftrack_jax.data.convert', 'convert nuScenes samples into the compact cache'),
-    'train': ('train.cftrack_task', 'train a config (resumes its workdir)'),
-    'track': ('eval.track', 'track every scene of a split and export nuScenes results'),
-    'eval': ('eval.evaluate', "evaluate results with the devkit's TrackingEval/DetectionEval"),
-    'demo': ('eval.demo', 'synthetic data -> train -> track -> evaluate -> pictures'),
+    'train': ('cftrack_jax.training.cftrack_task', 'train a config (resumes its workdir)'),
+    'track': ('cftrack_jax.evaluation.track', 'track every scene of a split and export nuScenes results'),
+    'eval': ('cftrack_jax.evaluation.evaluate', "evaluate results with the devkit's TrackingEval/DetectionEval"),
+    'demo': ('cftrack_jax.evaluation.demo', 'synthetic data -> train -> track -> evaluate -> pictures'),
     'viz': ('cftrack_jax.viz.cli', "draw one scene's tracks: camera + BEV frames and a video"),
-    'bench': ('eval.bench.suite', 'benchmarks against the reference procedures'),
-    'study': ('eval.studies', 'the studies behind the defaults (association weights)'),
-    'import': ('cftrack_jax.import_weights',
+    'bench': ('benchmarks.suite', 'benchmarks against the reference procedures'),
+    'study': ('studies', 'the studies behind the defaults (association weights)'),
+    'import': ('cftrack_jax.interop.import_weights',
                'import a CenterFusion / CenterTrack PyTorch checkpoint as a run folder'),
 }
 # cftrack study <name>: (module whose run(args) does the work, one-line help)
 _STUDIES = {
-    'association': ('eval.studies.association', 'choose the association weights on perturbed '
+    'association': ('studies.association', 'choose the association weights on perturbed '
                     'ground truth (docs/association_study.md)'),
-    'gt-ablation': ('eval.studies.association',
+    'gt-ablation': ('studies.association',
                     'the five association variants on perturbed ground truth of each --root'),
-    'learn-association': ('eval.studies.learn_association',
+    'learn-association': ('studies.learn_association',
                           'learn alpha, beta, delta through the soft association'),
-    'clip-association': ('eval.studies.clip_association',
+    'clip-association': ('studies.clip_association',
                          'fit the association through the soft tracker on clips against frame '
                          'pairs, scored in camera and scene mode'),
-    'demo-curve': ('eval.studies.demo_curve', "mAP and AMOTA against training minutes of the "
+    'demo-curve': ('studies.demo_curve', "mAP and AMOTA against training minutes of the "
                    "demo's set-up (or a variant of it), one devkit score per checkpoint"),
-    'radar-depth': ('eval.studies.radar_depth', "a trained network's depth error, primary head "
+    'radar-depth': ('cftrack_jax.evaluation.radar_depth', "a trained network's depth error, primary head "
                     'against the radar secondary head, for objects with and without radar'),
-    'capacity': ('eval.studies.capacity', "scene mode's track pool: num_slots x max_age on "
+    'capacity': ('studies.capacity', "scene mode's track pool: num_slots x max_age on "
                  'six-camera ground truth, noise-free and noisy, with what each pool lost'),
 }
 # The project's error types (module, class name): bad input, printed as one line. Only a class
 # whose module is imported can have been raised, so none is imported to catch it.
 _ERRORS = (
     ('cftrack_jax.data.nuscenes_reader', 'DataError'),
-    ('cftrack_jax.file_detections', 'DetectionsFileError'),
-    ('cftrack_jax.export', 'ExportError'),
+    ('cftrack_jax.detections.file', 'DetectionsFileError'),
+    ('cftrack_jax.nuscenes.export', 'ExportError'),
     ('cftrack_jax.viz', 'VizError'),
-    ('train.config_util', 'ConfigError'),
-    ('train.checkpoint', 'CheckpointError'),
-    ('train.trainer', 'TrainError'),
-    ('eval.track', 'TrackError'),
-    ('eval.validate', 'ResultsError'),
-    ('eval.bench.suite', 'BenchError'),
-    ('cftrack_jax.import_weights', 'WeightsError'),
-    ('cftrack_jax.torch_file', 'TorchFileError'),
-    ('eval.demo', 'DemoError'),
+    ('cftrack_jax.core.config_util', 'ConfigError'),
+    ('cftrack_jax.training.checkpoint', 'CheckpointError'),
+    ('cftrack_jax.training.trainer', 'TrainError'),
+    ('cftrack_jax.evaluation.track', 'TrackError'),
+    ('cftrack_jax.nuscenes.validate', 'ResultsError'),
+    ('benchmarks.suite', 'BenchError'),
+    ('cftrack_jax.interop.import_weights', 'WeightsError'),
+    ('cftrack_jax.interop.torch_file', 'TorchFileError'),
+    ('cftrack_jax.evaluation.demo', 'DemoError'),
 )
+
+
+def checkout_module(name: str):
+  """Imports `name` of the repository's benchmarks/ or studies/ (not installed with the package:
+  they run from a checkout, whose root is put on sys.path when it is not there yet)."""
+  import pathlib  # pylint: disable=g-import-not-at-top
+  top = name.split('.')[0]
+  if top in ('benchmarks', 'studies') and top not in sys.modules:
+    root = pathlib.Path(__file__).resolve().parents[1]
+    if not (root / top / '__init__.py').is_file():
+      raise SystemExit(f'cftrack: {top}/ is not installed with the package: run this command '
+                       'from a checkout of the repository')
+    if str(root) not in sys.path:
+      sys.path.append(str(root))
+  return importlib.import_module(name)
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -80,7 +95,7 @@ def _add_synth(p: argparse.ArgumentParser) -> None:
                  'scenes do (default 1; 0: all equal)')
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',),
                  help='comma-separated camera channels (default CAM_FRONT)')
-  from cftrack_jax.data import synth_world  # pylint: disable=g-import-not-at-top (numpy only)
+  from cftrack_jax.data.synth import world as synth_world  # pylint: disable=g-import-not-at-top (numpy only)
   p.add_argument('--seed', type=int, default=0)
   p.add_argument('--preset', default='default', choices=tuple(synth_world.PRESETS),
                  help="the world: 'default' (the hard one), 'demo' (objects within 40 m "
@@ -96,11 +111,11 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
   p.add_argument('--cameras', type=_csv, default=('CAM_FRONT',))
   p.add_argument('--config', default=None,
                  help='config whose data fields (sweeps, max_pc, ...) the cache follows '
-                 '(default: the installed configs/synthetic_small.py)')
+                 '(default: the installed cftrack_jax/configs/synthetic_small.py)')
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
-  from train import config_util  # pylint: disable=g-import-not-at-top (imports no JAX)
+  from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top (imports no JAX)
   config_util.add_train_flags(p)
 
 
@@ -122,7 +137,7 @@ def _add_track(p: argparse.ArgumentParser) -> None:
   _add_data_flags(p)
   p.add_argument('--out', required=True, help='results folder')
   p.add_argument('--config', help='config file when tracking ground truth '
-                 '(default configs/synthetic_small.py)')
+                 '(default cftrack_jax/configs/synthetic_small.py)')
   p.add_argument('--scenes-per-batch', type=int, default=4,
                  help='scenes vmapped per call (default 4)')
   p.epilog = 'Any --config.key=value overrides a config field (e.g. --config.track.beta=0.1).'
@@ -140,7 +155,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 def _add_demo(p: argparse.ArgumentParser) -> None:
   p.add_argument('--workdir', default='runs/demo', help='the run folder (default runs/demo)')
   p.add_argument('--train', action='store_true',
-                 help='train configs/synthetic_small.py from scratch (within --minutes) instead '
+                 help='train cftrack_jax/configs/synthetic_small.py from scratch (within --minutes) instead '
                  'of tracking with the committed reference checkpoint')
   p.add_argument('--minutes', type=float, default=9.0,
                  help='with --train: the training time budget in minutes (default 9)')
@@ -167,7 +182,7 @@ def _add_viz(p: argparse.ArgumentParser) -> None:
 
 
 def _add_bench(p: argparse.ArgumentParser) -> None:
-  from eval.bench import suite  # pylint: disable=g-import-not-at-top  (the registry: no JAX)
+  suite = checkout_module('benchmarks.suite')   # the registry: no JAX
   p.add_argument('what', choices=tuple(suite.BENCHMARKS))
   p.add_argument('--json', help='write the flat figures to this file')
   p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
@@ -183,7 +198,7 @@ def _join(values) -> str:
 
 
 def _add_study(p: argparse.ArgumentParser) -> None:
-  from configs.studies import association as study_config  # pylint: disable=g-import-not-at-top
+  study_config = checkout_module('studies.configs.association')
   c = study_config.get_config()   # the studies' settings: the flags' defaults
   noise = lambda values: ','.join(f'{k}={v:g}' for k, v in values.items())
   sub = p.add_subparsers(dest='study', required=True, metavar='STUDY')
@@ -193,7 +208,7 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   for name, q in studies.items():
     q.set_defaults(study_module=_STUDIES[name][0])
     if name in ('association', 'gt-ablation', 'learn-association', 'clip-association'):
-      q.epilog = 'Defaults: configs/studies/association.py.'
+      q.epilog = 'Defaults: studies/configs/association.py.'
 
   q = studies['association']
   q.add_argument('--synth', default=c.synth, help='synthetic dataroot (mini_train, mini_val)')
@@ -278,7 +293,7 @@ def _add_study(p: argparse.ArgumentParser) -> None:
   q.add_argument('--every', type=int, default=600, help='steps between scored checkpoints')
   q.add_argument('--override', action='append', default=[], metavar='KEY=VALUE',
                  help='a config override, e.g. fusion.radar=False or data.input_w=320 (repeat)')
-  from cftrack_jax.data import synth_world  # pylint: disable=g-import-not-at-top (numpy only)
+  from cftrack_jax.data.synth import world as synth_world  # pylint: disable=g-import-not-at-top (numpy only)
   q.add_argument('--preset', default='default', choices=tuple(synth_world.PRESETS),
                  help="the synthetic world's preset (WORKDIR/world, or WORKDIR/world_PRESET "
                  'for the others)')
@@ -335,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
   """Runs a command line (default sys.argv[1:]); returns its exit status.
 
-  Ctrl-C (cftrack_jax/interrupts.py): the command stops, what it wrote to its --out is removed
+  Ctrl-C (cftrack_jax/core/interrupts.py): the command stops, what it wrote to its --out is removed
   (synth, track, viz, import), and `cftrack <command>: interrupted` is the one line printed. The
   process's own command line (argv None) then ends with status 130 within a few seconds, even
   inside an XLA compilation; an in-process caller (argv given) gets the KeyboardInterrupt back.
@@ -368,12 +383,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
   """Runs the subcommand."""
-  module = importlib.import_module(_COMMANDS[args.command][0])
+  module = checkout_module(_COMMANDS[args.command][0])
   if args.command == 'train':  # the trainer reads the flags parsed here (and args.overrides)
     return int(module.main(args, debug=args.debug) or 0)
   code = int(module.run(args) or 0)
   if args.command == 'eval' and args.ablation and code == 0:
-    code = int(importlib.import_module('eval.studies.ablation').run(args) or 0)
+    code = int(importlib.import_module('cftrack_jax.evaluation.ablation').run(args) or 0)
   return code
 
 

@@ -82,9 +82,9 @@ def synth_nusc(synth_root):
 
 @pytest.fixture(scope='session')
 def small_cfg_factory(synth_root, tmp_path_factory):
-  """configs/synthetic_small.py on the synthetic world, its cache converted once per session,
+  """cftrack_jax/configs/synthetic_small.py on the synthetic world, its cache converted once per session,
   pre_hm disturbances off (deterministic targets): call it for a fresh config to modify."""
-  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
   from cftrack_jax.data import convert  # pylint: disable=g-import-not-at-top
 
   def make():

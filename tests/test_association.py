@@ -1,6 +1,6 @@
 """Association against CenterTrack's Tracker.step gating + greedy_assignment (docs/reference.md §7.2).
 
-The NumPy reference (eval/bench/reference.py) is written from the reference text, not from CenterTrack's code:
+The NumPy reference (benchmarks/reference.py) is written from the reference text, not from CenterTrack's code:
 squared distance between (ct + tracking) and the track ct, gated by both box areas and the class,
 then rows in order take their argmin while it is < 1e16, and the column is set to 1e18.
 Inputs are quantised to multiples of 0.5 px so float32 and float64 give the same distances and
@@ -9,15 +9,17 @@ ties (which both np.argmin and jnp.argmin break towards the first index) are exe
 
 from __future__ import annotations
 
+from hypothesis import given
+from hypothesis import settings
+from hypothesis import strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
 
-from cftrack_jax import association
-from cftrack_jax import types
-from eval.bench.reference import centertrack_greedy
+from benchmarks.reference import centertrack_greedy
+from cftrack_jax.core import types
+from cftrack_jax.tracking import association
 
 K, M, B = 24, 32, 64     # detection slots, track slots, random cases per batch
 

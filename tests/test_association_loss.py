@@ -1,4 +1,4 @@
-"""The training-time association loss (cftrack_jax/association_loss.py) on a real batch of the
+"""The training-time association loss (cftrack_jax/tracking/association_loss.py) on a real batch of the
 synthetic world: oracle heads make the true matches near certain, wrong displacements do not,
 gradients reach the weights and the heads, and `cftrack track` picks the learned weights up."""
 
@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cftrack_jax import association_loss
 from cftrack_jax.data import pipeline
 from cftrack_jax.data import targets as targets_lib
-from eval import track as track_lib
-from train import cftrack_task
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.tracking import association_loss
+from cftrack_jax.training import cftrack_task
 
 
 @pytest.fixture(scope='module')
@@ -211,9 +211,11 @@ def test_per_frame_network_is_each_frames_own_pass():
 
 def _per_frame_sharded_equals_unsharded():
   """Run by the next test in a process with 2 host devices: per_frame's value and gradient on
-  inputs sharded over a 1-D 'data' mesh (train/sharding.py's layout: the B*T leading axis) equal
+  inputs sharded over a 1-D 'data' mesh (cftrack_jax/training/sharding.py's layout: the B*T leading axis) equal
   the unsharded ones, and the outputs stay sharded over the batch."""
-  from jax.sharding import Mesh, NamedSharding, PartitionSpec  # pylint: disable=g-import-not-at-top
+  from jax.sharding import Mesh  # pylint: disable=g-import-not-at-top
+  from jax.sharding import NamedSharding
+  from jax.sharding import PartitionSpec
   assert jax.device_count() == 2
   b, t = 4, 3
   net, variables, (image, scale, boxes) = _tiny_case(b, t)

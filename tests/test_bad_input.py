@@ -19,18 +19,18 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.geometry_utils import BoxVisibility
+import pytest
 
 from cftrack_jax import cli
-from cftrack_jax import file_detections
-from cftrack_jax import interrupts
+from cftrack_jax.core import config_util
+from cftrack_jax.core import interrupts
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data.nuscenes_reader import DataError
-from eval import validate
-from train import config_util
+from cftrack_jax.detections import file as file_detections
+from cftrack_jax.nuscenes import validate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CAM = 'CAM_FRONT'
@@ -266,7 +266,7 @@ def test_track_refuses_a_nan_translation(real_root, tmp_path, track_cache, capsy
 
 # ----------------------------------------------------------------------------- cftrack train
 def _train_argv(workdir, *overrides) -> list[str]:
-  return ['train', '--config', str(ROOT / 'configs' / 'synthetic_small.py'), '--workdir',
+  return ['train', '--config', str(ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'), '--workdir',
           str(workdir), *overrides]
 
 
@@ -346,7 +346,7 @@ def _track_gt_argv(root, out, *flags) -> list[str]:
 ])
 def test_duplicate_or_no_cameras_are_refused_at_parsing(synth_root, tmp_path, capsys, value,
                                                         message):
-  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
   override = f'--config.data.cameras={value}'
   with pytest.raises(config_util.ConfigError, match=re.escape(message)):
     config_util.apply_overrides(synthetic_small.get_config(), [override])
@@ -366,7 +366,7 @@ def test_duplicate_or_no_cameras_are_refused_at_parsing(synth_root, tmp_path, ca
     ('fp=-1', 'noise fp must be >= 0'),
 ])
 def test_non_finite_noise_is_refused_naming_the_key(text, message):
-  from cftrack_jax import gt_detections  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.detections import gt as gt_detections  # pylint: disable=g-import-not-at-top
   with pytest.raises(ValueError, match=re.escape(message)):
     gt_detections.Noise.parse(text)
 
@@ -374,7 +374,7 @@ def test_non_finite_noise_is_refused_naming_the_key(text, message):
 def test_many_false_boxes_get_their_slots_or_are_refused():
   """fp=500: as many false-box slots as the draws need (2 fp), not 8 without a word; fewer slots
   than fp asked for are refused."""
-  from cftrack_jax import gt_detections  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.detections import gt as gt_detections  # pylint: disable=g-import-not-at-top
   assert gt_detections.Noise.parse('fp=500').num_fp_slots == 1000
   with pytest.raises(ValueError, match=r'fp=500 false boxes per frame do not fit 8 false-box'):
     gt_detections.Noise.parse('fp=500', num_fp_slots=8)
@@ -439,7 +439,7 @@ def _duplicated_file(tmp_path, name: str, box: dict) -> pathlib.Path:
 
 
 def test_a_sample_token_listed_twice_is_refused_by_every_reader(tmp_path):
-  from cftrack_jax import results_format  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.nuscenes import results_format  # pylint: disable=g-import-not-at-top
   from cftrack_jax.viz import scene as viz_scene  # pylint: disable=g-import-not-at-top
   dets = _duplicated_file(tmp_path, 'dets.json', _box(sample_token='a'))
   tracks = _duplicated_file(tmp_path, 'tracking_results.json', dict(
@@ -476,6 +476,7 @@ def small_net():
   """(config, flattened variable shapes, random values: variances >= 0) of the 'conv' network
   (tests/test_import_weights.py's layout helpers; nothing is compiled)."""
   from flax import traverse_util  # pylint: disable=g-import-not-at-top
+
   from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cfg = tiw._small_config()  # pylint: disable=protected-access
@@ -492,7 +493,7 @@ def _zero_init(shapes) -> dict:
 
 @pytest.mark.parametrize('case', ['foreign', 'empty', 'heads only'])
 def test_import_refuses_a_file_that_fills_little_of_the_network(small_net, case):
-  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cfg, shapes, values = small_net
   sd = {'foreign': {'encoder.layer1.weight': np.ones((4, 4), np.float32)}, 'empty': {},
@@ -519,7 +520,7 @@ def test_import_refuses_a_file_that_fills_little_of_the_network(small_net, case)
      'least -1'),
 ])
 def test_import_refuses_non_finite_weights_and_negative_variances(small_net, key, bad, message):
-  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cfg, shapes, values = small_net
   sd = tiw.centerfusion_dict(values)
@@ -531,11 +532,11 @@ def test_import_refuses_non_finite_weights_and_negative_variances(small_net, key
 
 def _import_argv(pth, out, *flags) -> list[str]:
   return ['import', '--checkpoint', str(pth), '--config',
-          str(ROOT / 'configs' / 'synthetic_small.py'), '--out', str(out), *flags]
+          str(ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'), '--out', str(out), *flags]
 
 
 def test_cli_import_refuses_a_foreign_file_unless_allow_partial(tmp_path, capsys, monkeypatch):
-  from cftrack_jax import import_weights  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   pth = tmp_path / 'other.pth'
   tiw.save_zip(pth, {'state_dict': tiw.torch_state_dict({'encoder.w': np.ones(3, np.float32)},
@@ -575,7 +576,7 @@ def test_reader_fuzzed_files_fail_only_with_its_own_error(tmp_path):
   """Cut and bit-flipped copies of test_import_weights' sample checkpoints (both formats), with
   a fixed seed: each one loads or raises TorchFileError naming the file, nothing else (the
   first reader let MemoryError, OverflowError, NotImplementedError, zlib.error ... through)."""
-  from cftrack_jax import torch_file  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.interop import torch_file  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   sources = {}
   for fmt, saver in tiw.SAVERS.items():
@@ -602,7 +603,7 @@ def test_reader_fuzzed_files_fail_only_with_its_own_error(tmp_path):
 
 
 def test_reader_refuses_a_view_larger_than_its_storage_before_allocating(tmp_path):
-  from cftrack_jax import torch_file  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.interop import torch_file  # pylint: disable=g-import-not-at-top
   from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cases = {   # (shape, stride, offset) over a storage of 4 elements
       'huge': ((100000, 100000), (0, 0), 0,
@@ -700,7 +701,7 @@ def test_ctrl_c_stops_track_early_and_during_compilation(synth_root, small_cfg_f
 
 _SCRIPT = '''
 import ctypes, gc, sys, time
-from cftrack_jax import interrupts
+from cftrack_jax.core import interrupts
 mode = sys.argv[1]
 if mode == 'gc':   # most of the time in a gc callback, where an exception is dropped
   gc.callbacks.append(lambda phase, info: time.sleep(0.3))
@@ -744,7 +745,7 @@ def test_interrupted_command_leaves_no_half_written_out(tmp_path, capsys, monkey
   """In-process (the KeyboardInterrupt comes back to the caller): what the command wrote into
   --out is removed, a folder it made entirely; files that were there before and that it left
   alone stay."""
-  from eval import track  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.evaluation import track  # pylint: disable=g-import-not-at-top
   out = tmp_path / 'out'
 
   def interrupted_run(args):

@@ -1,7 +1,7 @@
-"""Smoke tests of `cftrack bench` (eval/bench/suite.py): the command, its JSON and its table.
+"""Smoke tests of `cftrack bench` (benchmarks/suite.py): the command, its JSON and its table.
 
 Only the cheapest benchmark runs here (`bench data --quick`, on the shared synthetic world via
-$CFTRACK_NUSCENES_REAL, which eval/bench/data.py honours); the heavy ones are run by hand for
+$CFTRACK_NUSCENES_REAL, which benchmarks/data.py honours); the heavy ones are run by hand for
 BENCHMARKS.md.
 """
 
@@ -13,8 +13,8 @@ import os
 import jax
 import pytest
 
+from benchmarks import suite
 from cftrack_jax import cli
-from eval.bench import suite
 
 
 @pytest.fixture(scope='module')

@@ -4,10 +4,10 @@ import pathlib
 
 import pytest
 
-from train import config_util
+from cftrack_jax.core import config_util
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CONFIGS = sorted(p for p in ROOT.glob('configs/*.py') if p.stem != '__init__')
+CONFIGS = sorted(p for p in ROOT.glob('cftrack_jax/configs/*.py') if p.stem != '__init__')
 
 
 @pytest.mark.parametrize('path', CONFIGS, ids=lambda p: p.stem)
@@ -22,9 +22,9 @@ def test_config_loads_with_the_paper_fields(path):
 
 
 def test_recipes_follow_the_digest():
-  cf = config_util.load_config(str(ROOT / 'configs/centerfusion_nuscenes.py'))
-  ct = config_util.load_config(str(ROOT / 'configs/centertrack_nuscenes.py'))
-  paper = config_util.load_config(str(ROOT / 'configs/paper_nuscenes.py'))
+  cf = config_util.load_config(str(ROOT / 'cftrack_jax/configs/centerfusion_nuscenes.py'))
+  ct = config_util.load_config(str(ROOT / 'cftrack_jax/configs/centertrack_nuscenes.py'))
+  paper = config_util.load_config(str(ROOT / 'cftrack_jax/configs/paper_nuscenes.py'))
   assert (cf.batch_size, cf.learning_rate, tuple(cf.train.lr_steps)) == (32, 2.5e-4, (50,))
   assert not cf.model.pre_img and not cf.model.pre_hm and cf.loss.tracking == 0
   assert (ct.batch_size, ct.learning_rate, ct.train.epochs) == (64, 2.5e-4, 70)

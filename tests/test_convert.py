@@ -8,9 +8,9 @@ import re
 import shutil
 
 import numpy as np
-import pytest
 from nuscenes.nuscenes import NuScenes
 from nuscenes.utils.data_classes import RadarPointCloud
+import pytest
 
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader as R
@@ -22,7 +22,7 @@ CAM = 'CAM_FRONT'
 
 @pytest.fixture(scope='module')
 def cfg():
-  c = convert.load_config('configs/synthetic_small.py')
+  c = convert.load_config('cftrack_jax/configs/synthetic_small.py')
   c.batch_size = 2
   return c
 
@@ -79,7 +79,7 @@ def test_resumes_after_interruption(tmp_path, real_root, real_nusc, cfg, full_ca
 
 def test_cli_run_skips_finished_samples(full_cache, real_root, capsys):
   args = argparse.Namespace(dataroot=str(real_root), version='v1.0-mini', out=str(full_cache),
-                            cameras=(CAM,), config='configs/synthetic_small.py')
+                            cameras=(CAM,), config='cftrack_jax/configs/synthetic_small.py')
   assert convert.run(args) == 0
   stats = json.loads(capsys.readouterr().out)
   assert stats['samples_skipped'] == 41 and stats['samples_written'] == 0

@@ -24,16 +24,18 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.data_classes import Box
-from nuscenes.utils.geometry_utils import BoxVisibility, transform_matrix, view_points
+from nuscenes.utils.geometry_utils import BoxVisibility
+from nuscenes.utils.geometry_utils import transform_matrix
+from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
+import pytest
 
-from cftrack_jax import decode as D
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import targets as T
+from cftrack_jax.model import decode as D
 
 FULL_WH = (1600, 900)
 INPUT_HW = (128, 224)
@@ -267,7 +269,7 @@ def test_round_trip_peak_origin_uses_the_training_target(encode_fn):
 
 
 @pytest.mark.skipif(not (ROOT / 'cftrack_jax' / 'data' / 'synth.py').exists(),
-                    reason='cftrack_jax/data/synth.py (the synthetic world writer) not present')
+                    reason='cftrack_jax/data/synth/__init__.py (the synthetic world writer) not present')
 def test_round_trip_synthetic_world(synth_nusc, encode_fn):
   for scene in synth_nusc.scene[:2]:
     sample = synth_nusc.get('sample', scene['first_sample_token'])

@@ -13,10 +13,10 @@ import pytest
 
 from cftrack_jax import cli
 from cftrack_jax.data import synth
-from eval import demo
-from eval import track as track_lib
-from eval.studies import demo_curve
-from train import checkpoint as ckpt_lib
+from cftrack_jax.evaluation import demo
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.training import checkpoint as ckpt_lib
+from studies import demo_curve
 
 # A few steps only: an untrained network scores below the default thresholds, so the test
 # lowers them to export its (poor) detections; the devkit then evaluates a real submission.
@@ -138,10 +138,11 @@ def test_the_reference_checkpoint_matches_its_provenance_and_detects(tmp_path):
   provenance records, is float32 and small, and detects objects of one frame of a freshly
   written world of its preset: its confident detections lie on true objects of their class."""
   import shutil  # pylint: disable=g-import-not-at-top
-  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
-  from cftrack_jax import inference  # pylint: disable=g-import-not-at-top
+
+  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top
   from cftrack_jax.data import pipeline  # pylint: disable=g-import-not-at-top
-  from train import config_util  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.model import inference  # pylint: disable=g-import-not-at-top
   variables, prov = demo.reference()
   assert (demo.REFERENCE_DIR / 'variables.npz').stat().st_size <= demo.REFERENCE_MAX_BYTES
   assert all(v.dtype == np.float32 for v in jax.tree.leaves(variables))

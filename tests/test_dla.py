@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import paper_nuscenes
+from cftrack_jax.configs import paper_nuscenes
 from cftrack_jax.model import dcn
 from cftrack_jax.model import dla
 from cftrack_jax.model import network

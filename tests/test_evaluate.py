@@ -1,4 +1,4 @@
-"""Tests of eval/evaluate.py, eval/validate.py and eval/summary.py.
+"""Tests of cftrack_jax/evaluation/evaluate.py, cftrack_jax/nuscenes/validate.py and cftrack_jax/evaluation/summary.py.
 
 The reference results are the ground truth itself, built here straight from the devkit's
 sample_annotation records (global boxes, instance tokens as ids, nusc.box_velocity, the devkit's
@@ -15,21 +15,23 @@ import copy
 import json
 
 import numpy as np
-import pytest
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.common.data_classes import EvalBoxes
-from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt
+from nuscenes.eval.common.loaders import add_center_dist
+from nuscenes.eval.common.loaders import filter_eval_boxes
+from nuscenes.eval.common.loaders import load_gt
 from nuscenes.eval.detection.constants import DETECTION_NAMES
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.eval.tracking.data_classes import TrackingBox
 from nuscenes.eval.tracking.evaluate import TrackingEval
 from nuscenes.eval.tracking.loaders import create_tracks
 from nuscenes.eval.tracking.utils import category_to_tracking_name
+import pytest
 
-from eval import evaluate as ev_lib
-from eval import summary as summary_lib
-from eval import validate
-from eval.validate import ResultsError
+from cftrack_jax.evaluation import evaluate as ev_lib
+from cftrack_jax.evaluation import summary as summary_lib
+from cftrack_jax.nuscenes import validate
+from cftrack_jax.nuscenes.validate import ResultsError
 
 VERSION = 'v1.0-mini'
 SPLIT = 'mini_val'

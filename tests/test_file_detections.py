@@ -7,14 +7,15 @@ CAM_FRONT's view comes back out of our export at the same global pose; the other
 import json
 
 import numpy as np
-import pytest
 from nuscenes.utils.data_classes import Box
-from nuscenes.utils.geometry_utils import BoxVisibility, box_in_image
+from nuscenes.utils.geometry_utils import box_in_image
+from nuscenes.utils.geometry_utils import BoxVisibility
 from pyquaternion import Quaternion
+import pytest
 
-from configs import synthetic_small
-from cftrack_jax import file_detections
-from eval import track as track_lib
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.detections import file
+from cftrack_jax.evaluation import track as track_lib
 
 
 @pytest.fixture(scope='module')
@@ -77,5 +78,5 @@ def test_tracks_carry_ids_and_only_tracking_classes(tracked):
 def test_bad_file_is_refused(tmp_path):
   bad = tmp_path / 'bad.json'
   bad.write_text(json.dumps({'results': {'tok': [{'translation': [0, 0, 0]}]}}))
-  with pytest.raises(file_detections.DetectionsFileError, match="results\\['tok'\\]\\[0\\] has no 'size'"):
-    file_detections.load_results(bad)
+  with pytest.raises(file.DetectionsFileError, match="results\\['tok'\\]\\[0\\] has no 'size'"):
+    file.load_results(bad)

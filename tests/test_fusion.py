@@ -1,9 +1,9 @@
 """Frustum fusion against a per-object NumPy loop of the reference procedure (docs/reference.md §3.1-3.4).
 
-The reference functions (eval/bench/reference.py) are written from docs/reference.md, object by object with
+The reference functions (benchmarks/reference.py) are written from docs/reference.md, object by object with
 NumPy slicing on CHW maps (negative slice starts included), and serve as the independent oracle
 for both `parity=True` (CenterFusion exactly) and `parity=False` (the paper's procedure). They are
-also the baseline of eval/bench/model.py.
+also the baseline of benchmarks/model.py.
 """
 
 from __future__ import annotations
@@ -15,10 +15,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cftrack_jax import types
+from benchmarks.reference import CALIB
+from benchmarks.reference import FULL_H
+from benchmarks.reference import FULL_W
+from benchmarks.reference import H
+from benchmarks.reference import make_config
+from benchmarks.reference import random_outputs
+from benchmarks.reference import random_pc_dep
+from benchmarks.reference import ref_gt_pc_hm
+from benchmarks.reference import ref_pred_pc_hm
+from benchmarks.reference import TRANS_OUT
+from benchmarks.reference import W
+from cftrack_jax.core import types
 from cftrack_jax.model import fusion
-from eval.bench.reference import (CALIB, FULL_H, FULL_W, H, TRANS_OUT, W, make_config, random_outputs,
-                            random_pc_dep, ref_gt_pc_hm, ref_pred_pc_hm)
 
 
 def random_boxes(rng, o, pc_dep):

@@ -3,7 +3,7 @@
 Zero-noise ground truth -> gt_detections -> track_scenes -> export -> the devkit's TrackingEval
 and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for every class present.
 
-* `cftrack track --detections gt` (eval/track.py, the command's own code path) on the synthetic
+* `cftrack track --detections gt` (cftrack_jax/evaluation/track.py, the command's own code path) on the synthetic
   world and on the real fixture. The devkit's ground truth is restricted, here in the test, to
   the annotations that the tracked camera sees by the devkit's own criterion (a box corner in
   the image, BoxVisibility.ANY, as get_sample_data and our reader use it): both datasets hold
@@ -11,7 +11,7 @@ and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for eve
   points to objects whose side alone is in view (a bus alongside, no corner in the image). The
   restriction is made before the devkit builds (and interpolates) its tracks. Everything the
   export writes is scored: a box the devkit does not evaluate would be a false positive.
-* The association study's path (eval/studies/association.py: `prepare`, `track_results`, in
+* The association study's path (studies/association.py: `prepare`, `track_results`, in
   memory) on the real fixture, scored by `evaluate.evaluate_tracking` with the devkit's ground
   truth restricted to the boxes fed.
 """
@@ -19,32 +19,34 @@ and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for eve
 from __future__ import annotations
 
 import contextlib
-import json
 import io
+import json
 import types as pytypes
 
 import numpy as np
-import pytest
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.common.data_classes import EvalBoxes
-from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_gt
+from nuscenes.eval.common.loaders import add_center_dist
+from nuscenes.eval.common.loaders import filter_eval_boxes
+from nuscenes.eval.common.loaders import load_gt
 from nuscenes.eval.detection.evaluate import DetectionEval
 from nuscenes.eval.tracking.data_classes import TrackingBox
 from nuscenes.eval.tracking.evaluate import TrackingEval
 from nuscenes.eval.tracking.loaders import create_tracks
 from nuscenes.utils.geometry_utils import BoxVisibility
 from pyquaternion import Quaternion
+import pytest
 
-from configs import synthetic_small
-from cftrack_jax import export
-from cftrack_jax import geometry
-from cftrack_jax import gt_detections
-from cftrack_jax import tracking
-from cftrack_jax import types
-from eval import evaluate as ev_lib
-from eval import track as track_lib
-from eval import validate
-from eval.studies import association as ab
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
+from cftrack_jax.detections import gt as gt_detections
+from cftrack_jax.evaluation import evaluate as ev_lib
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.nuscenes import export
+from cftrack_jax.nuscenes import validate
+from cftrack_jax.tracking import camera as camera_tracking
+from studies import association as ab
 
 SPLIT = 'mini_val'
 CAMERAS = ('CAM_FRONT',)
@@ -133,7 +135,7 @@ def test_track_command_ground_truth_scores_perfectly(track_command):
 @pytest.fixture(scope='module')
 def tracked(real_nusc):
   es = ab.prepare('real', real_nusc, SPLIT, CAMERAS)
-  cfg = tracking.TrackConfig.from_config({}, num_slots=64, max_age=10, propagate=False)
+  cfg = camera_tracking.TrackConfig.from_config({}, num_slots=64, max_age=10, propagate=False)
   tokens = [s['token'] for s in real_nusc.sample]
   return es, ab.track_results(es, cfg, gt_detections.Noise.create()), tokens
 

@@ -13,15 +13,15 @@ import struct
 import tarfile
 import zipfile
 
+from flax import traverse_util
 import jax
 import ml_collections
 import numpy as np
 import pytest
-from flax import traverse_util
 
 from cftrack_jax import cli
-from cftrack_jax import import_weights
-from cftrack_jax import torch_file
+from cftrack_jax.interop import import_weights
+from cftrack_jax.interop import torch_file
 from cftrack_jax.model import network
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -291,7 +291,7 @@ DCN_TABLE = {
     'params/secondary/velocity/conv2/bias': 'velocity.4.bias',
     'params/secondary/nuscenes_att/conv3/kernel': 'nuscenes_att.6.weight',
 }
-CONV_TABLE = {   # the 'conv' node (configs/synthetic_small.py): torch's Conv = Sequential(conv, BN)
+CONV_TABLE = {   # the 'conv' node (cftrack_jax/configs/synthetic_small.py): torch's Conv = Sequential(conv, BN)
     'params/backbone/ida_up/proj_1/conv/conv/kernel': 'ida_up.proj_1.conv.0.weight',
     'batch_stats/backbone/dla_up/ida_2/node_3/conv/bn/mean':
         'dla_up.ida_2.node_3.conv.1.running_mean',
@@ -344,7 +344,7 @@ def torch_layout(value: np.ndarray) -> np.ndarray:
 
 
 def _small_config(node: str = 'conv'):
-  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
   cfg = synthetic_small.get_config()
   if node == 'dcn':
     cfg.model.levels, cfg.model.node = (1, 1, 1, 2, 2, 1), 'dcn'
@@ -523,8 +523,8 @@ def test_convert_module_prefixed_file(trees):
 def test_cli_import_end_to_end(tmp_path, trees, capsys):
   """A legacy-format CenterFusion-layout file -> cftrack import -> the folder that track and
   train read."""
-  from eval import track  # pylint: disable=g-import-not-at-top
-  from train import checkpoint  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.evaluation import track  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.training import checkpoint  # pylint: disable=g-import-not-at-top
   _, _, values = trees['conv']
   sd = centerfusion_dict(values, drop=('tracking.', 'base.pre_img_layer.', 'base.pre_hm_layer.'))
   sd['base.fc.weight'] = np.ones((4, 128, 1, 1), np.float32)
@@ -533,7 +533,7 @@ def test_cli_import_end_to_end(tmp_path, trees, capsys):
   save_legacy(pth, {'epoch': 60, 'state_dict': torch_state_dict(
       {f'module.{k}': v for k, v in sd.items()})})
   out = tmp_path / 'runs' / 'imported'
-  argv = ['import', '--checkpoint', str(pth), '--config', str(ROOT / 'configs/synthetic_small.py'),
+  argv = ['import', '--checkpoint', str(pth), '--config', str(ROOT / 'cftrack_jax/configs/synthetic_small.py'),
           '--out', str(out), '--config.seed=0']
   assert cli.main(argv) == 0
   printed = capsys.readouterr().out

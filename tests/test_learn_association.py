@@ -1,5 +1,5 @@
 """Learning the association weights through the soft association recovers the Gaussian
-negative log-likelihood's weights (eval/studies/learn_association.py)."""
+negative log-likelihood's weights (studies/learn_association.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from eval.studies import learn_association as la
+from studies import learn_association as la
 
 
 @pytest.mark.parametrize('noise', [la.PairNoise.default(), dataclasses.replace(

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import paper_nuscenes
-from cftrack_jax import losses
-from cftrack_jax import types
+from cftrack_jax.configs import paper_nuscenes
+from cftrack_jax.core import types
+from cftrack_jax.model import losses
 
 LOG2 = math.log(2.0)
 

@@ -20,8 +20,11 @@ import sys
 import numpy as np
 import pytest
 
+from cftrack_jax.core import config_util
+from cftrack_jax.training import checkpoint
+from cftrack_jax.training import metrics
+from cftrack_jax.training import trainer
 from tests import toy_task
-from train import checkpoint, config_util, metrics, trainer
 
 pytestmark = pytest.mark.xdist_group('train')  # the worker that has the toy task compiled
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""The small CFTrackNet (configs/synthetic_small.py) runs under jit, with and without GT fusion."""
+"""The small CFTrackNet (cftrack_jax/configs/synthetic_small.py) runs under jit, with and without GT fusion."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import synthetic_small
-from cftrack_jax import losses
-from cftrack_jax import types
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import types
 from cftrack_jax.model import dla
 from cftrack_jax.model import heads
+from cftrack_jax.model import losses
 from cftrack_jax.model import network
 
 B = 2

@@ -10,7 +10,7 @@ them with the devkit's own annotation boxes:
   minimiser of `losses.total_loss` is reached in a few hundred cheap steps. Whatever the network,
   that minimiser must decode to the annotations (with `amodal_origin='peak'`, the decoding that
   matches the amodal-offset target).
-* slow: the small CFTrackNet (configs/synthetic_small.py) trained on one synthetic image, decoded
+* slow: the small CFTrackNet (cftrack_jax/configs/synthetic_small.py) trained on one synthetic image, decoded
   through the inference path (prediction-driven fusion, BatchNorm in inference mode).
 """
 
@@ -21,21 +21,23 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
-import optax
-import pytest
 from nuscenes.utils.data_classes import Box
+import optax
 from pyquaternion import Quaternion
+import pytest
 
-from configs import synthetic_small
-from cftrack_jax import decode as D
-from cftrack_jax import geometry
-from cftrack_jax import inference
-from cftrack_jax import losses
-from cftrack_jax import types
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import targets as T
+from cftrack_jax.model import decode as D
 from cftrack_jax.model import heads
+from cftrack_jax.model import inference
+from cftrack_jax.model import losses
 from cftrack_jax.model import network
-from tests.test_decode import OUTPUT_HW, TRANS_OUT, real_boxes
+from tests.test_decode import OUTPUT_HW
+from tests.test_decode import real_boxes
+from tests.test_decode import TRANS_OUT
 
 K = 64
 ALL_HEADS = dict(heads.primary_head_channels(10), **heads.SECONDARY_HEAD_CHANNELS)

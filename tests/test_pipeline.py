@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import augment
 from cftrack_jax.data import convert
 from cftrack_jax.data import pipeline
@@ -19,7 +19,7 @@ F = types.RADAR_FIELD
 
 @pytest.fixture(scope='module')
 def cfg():
-  c = convert.load_config('configs/synthetic_small.py')
+  c = convert.load_config('cftrack_jax/configs/synthetic_small.py')
   c.batch_size = 4
   return c
 

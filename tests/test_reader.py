@@ -4,13 +4,15 @@ import json
 import pathlib
 
 import numpy as np
-import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.data_classes import RadarPointCloud
-from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box, view_points
+from nuscenes.utils.geometry_utils import BoxVisibility
+from nuscenes.utils.geometry_utils import points_in_box
+from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
+import pytest
 
-from cftrack_jax import types
+from cftrack_jax.core import types
 from cftrack_jax.data import nuscenes_reader as R
 
 CAM = 'CAM_FRONT'

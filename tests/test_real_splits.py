@@ -17,13 +17,13 @@ import json
 import ml_collections
 import pytest
 
-from configs import synthetic_small
-from cftrack_jax import gt_detections
+from cftrack_jax.configs import synthetic_small
 from cftrack_jax.data import cache
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
-from eval import evaluate
-from eval import track as track_lib
+from cftrack_jax.detections import gt as gt_detections
+from cftrack_jax.evaluation import evaluate
+from cftrack_jax.evaluation import track as track_lib
 
 SPLIT = 'mini_val'
 NOISE = 'center_px=12,depth_m=1.5,velocity_mps=1.0,drop=0.15,fp=3,seed=7'

@@ -1,4 +1,4 @@
-"""Scene mode (cftrack_jax/scene_tracking.py): one world-frame tracker for all cameras.
+"""Scene mode (cftrack_jax/tracking/scene.py): one world-frame tracker for all cameras.
 
 * One camera, no ego motion: scene mode and camera mode make the same matches, ids and boxes
   (the world-frame projection of a track is the camera-mode track's own centre and box).
@@ -24,19 +24,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import paper_nuscenes
-from configs import synthetic_small
-from cftrack_jax import file_detections
-from cftrack_jax import geometry
-from cftrack_jax import gt_detections
-from cftrack_jax import scene_tracking
-from cftrack_jax import tracking
-from cftrack_jax import types
-from cftrack_jax import world
+from benchmarks import track as bench_track
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import synth
-from eval import evaluate
-from eval.bench import track as bench_track
-from eval import track as track_lib
+from cftrack_jax.detections import file
+from cftrack_jax.detections import gt as gt_detections
+from cftrack_jax.evaluation import evaluate
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.tracking import camera as camera_tracking
+from cftrack_jax.tracking import defaults as tracker_defaults
+from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import world
 from tests.conftest import CAMERAS6
 
 FULL_WH = (1600, 900)
@@ -88,7 +88,7 @@ def _detections(frames: types.Frame, location_g, cls, score, velocity_g=None
 
 @pytest.fixture(scope='module')
 def track_cfg():
-  return tracking.TrackConfig.from_config({}, num_slots=8, max_age=1, new_thresh=0.3,
+  return camera_tracking.TrackConfig.from_config({}, num_slots=8, max_age=1, new_thresh=0.3,
                                           track_thresh=0.1)
 
 
@@ -104,8 +104,8 @@ def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
   dets = _detections(frames, location_g.astype(np.float32), rng.integers(0, 2, n),
                      rng.uniform(0.4, 1.0, n))
   assert dets.valid.sum() > 3 * t
-  scene = tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0))
-  _, cam_out = tracking.track_scene_jit(file_detections.replay, None, scene, track_cfg)
+  scene = camera_tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0))
+  _, cam_out = camera_tracking.track_scene_jit(file.replay, None, scene, track_cfg)
   many = jax.tree.map(lambda x: x[None], scene)                        # C = 1
   _, world_out = _run_full(many, track_cfg)
   to_global = np.asarray(world.cam_to_global(frames.cam_to_ego, frames.ego_to_global))
@@ -129,13 +129,13 @@ def _two_cameras(location_g, t, ego_x=None, yaws=(0.0, -60.0), velocity_g=None):
     n = location_g.shape[1]
     dets = _detections(frames, location_g, np.zeros(n, np.int32), np.linspace(0.9, 0.8, n),
                        velocity_g)
-    cams.append(tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0)))
+    cams.append(camera_tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0)))
   return jax.tree.map(lambda *a: np.stack(a), *cams)
 
 
 def _run_full(scene, track_cfg):
   """scene_tracking.track_scene of recorded detections (the paper config's merge rule)."""
-  track = functools.partial(scene_tracking.track_scene, file_detections.replay, merge_rule='ray')
+  track = functools.partial(scene_tracking.track_scene, file.replay, merge_rule='ray')
   return jax.jit(track)(None, scene, track_cfg)
 
 
@@ -189,8 +189,8 @@ def test_object_crossing_a_gap_between_cameras_keeps_its_id(track_cfg):
 
 
 def _pre_hm_peak(params, frame, pre_hm, pre_image, extra):
-  """file_detections.replay, its last (padding) slot's rot_y carrying pre_hm's peak."""
-  dets = file_detections.replay(params, frame, pre_hm, pre_image, extra)
+  """file.replay, its last (padding) slot's rot_y carrying pre_hm's peak."""
+  dets = file.replay(params, frame, pre_hm, pre_image, extra)
   return dets.replace(rot_y=dets.rot_y.at[-1].set(jnp.max(pre_hm)))
 
 
@@ -215,7 +215,7 @@ def test_next_cameras_pre_hm_holds_a_track_it_never_detected(track_cfg):
   assert set(np.asarray(out.id)[np.asarray(out.valid)].tolist()) == {1}
   # Camera mode: camera 1's own tracker never had the object, so its heatmap is empty then.
   cam1 = jax.tree.map(lambda x: x[1], scene)
-  _, (_, cam_dets) = tracking.track_scene_jit(_pre_hm_peak, None, cam1, track_cfg,
+  _, (_, cam_dets) = camera_tracking.track_scene_jit(_pre_hm_peak, None, cam1, track_cfg,
                                               return_detections=True)
   assert np.asarray(cam_dets.rot_y)[s + 1, -1] == 0.0
 
@@ -301,10 +301,10 @@ def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
 
 def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_factory, capsys):
   """The dense world (over 128 evaluated objects in its scene, over 100 in each sample) tracked
-  noise-free in scene mode with configs/paper_nuscenes.py's pool: nothing lost, AMOTA >= 0.99.
+  noise-free in scene mode with cftrack_jax/configs/paper_nuscenes.py's pool: nothing lost, AMOTA >= 0.99.
   The paper config's old pool of 128 slots for all six cameras loses births there, which
   run.json counts and one warning line reports."""
-  paper = paper_nuscenes.track_config()
+  paper = tracker_defaults.track_config()
   out = tmp_path_factory.mktemp('dense_paper')
   m = _gt_scene_mode(dense_root, out, tmp_path_factory, num_slots=paper.num_slots,
                      max_age=paper.max_age)
@@ -324,7 +324,7 @@ def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_fact
 def test_network_in_scene_mode(small_cfg_factory, tmp_path):
   """The network as scene mode's detect_fn (vmapped over the cameras inside the scan), through
   track_split and the export: untrained, with the thresholds lowered so that it reports."""
-  from cftrack_jax import inference  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.model import inference  # pylint: disable=g-import-not-at-top
   from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
   cfg = small_cfg_factory()
   cfg.track.mode = 'scene'
@@ -371,7 +371,7 @@ def test_smoothing_filters_a_parked_objects_location_and_velocity(track_cfg):
 
 def test_smoothing_is_refused_where_it_cannot_apply():
   with pytest.raises(ValueError, match='smooth_location must be in'):
-    tracking.TrackConfig.from_config({'smooth_location': 1.0})
+    camera_tracking.TrackConfig.from_config({'smooth_location': 1.0})
   cfg = synthetic_small.get_config()
   cfg.track.mode, cfg.track.smooth_velocity = 'camera', 0.5
   with pytest.raises(track_lib.TrackError, match='smooth_velocity = 0.5 needs cfg.track.mode'):

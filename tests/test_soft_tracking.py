@@ -1,4 +1,4 @@
-"""The soft tracker and the clip loss (cftrack_jax/soft_tracking.py).
+"""The soft tracker and the clip loss (cftrack_jax/tracking/soft.py).
 
 * At a low temperature the soft tracker is the hard one (camera mode on perturbed ground truth
   with misses and false boxes; scene mode on a hand-off between two cameras with a miss).
@@ -20,21 +20,21 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cftrack_jax import association
-from cftrack_jax import file_detections
-from cftrack_jax import gt_detections
-from cftrack_jax import scene_tracking
-from cftrack_jax import soft_tracking
-from cftrack_jax import tracking
-from cftrack_jax import world
-from eval.studies import association as association_study
-from eval.studies import clip_association
+from cftrack_jax.detections import file
+from cftrack_jax.detections import gt
+from cftrack_jax.tracking import association
+from cftrack_jax.tracking import camera as camera_tracking
+from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import soft as soft_tracking
+from cftrack_jax.tracking import world
+from studies import association as association_study
+from studies import clip_association
 from tests import test_scene_tracking as scene_cases
 from tests import test_tracking as camera_cases
 
-NOISE = gt_detections.Noise.create(center_px=1.0, depth_m=0.2, velocity_mps=0.1, drop=0.2, fp=1,
+NOISE = gt.Noise.create(center_px=1.0, depth_m=0.2, velocity_mps=0.1, drop=0.2, fp=1,
                                    seed=2, num_fp_slots=4)
-STUDY_NOISE = gt_detections.Noise.create(center_px=8.0, depth_m=1.5, velocity_mps=0.5, drop=0.1,
+STUDY_NOISE = gt.Noise.create(center_px=8.0, depth_m=1.5, velocity_mps=0.5, drop=0.1,
                                          fp=1, seed=2, num_fp_slots=4)
 
 
@@ -55,7 +55,7 @@ def _camera_case(noisy: bool = False):
   light noise, or the association study's (noisy)."""
   noise = STUDY_NOISE if noisy else NOISE
   scene = camera_cases.scene_of(3)
-  label = lambda f, e: gt_detections.detect_labelled(noise, f, None, None, e)
+  label = lambda f, e: gt.detect_labelled(noise, f, None, None, e)
   dets, inst, _ = jax.vmap(label)(scene.frames, scene.extra)
   return scene, dets, inst
 
@@ -63,7 +63,7 @@ def _camera_case(noisy: bool = False):
 def test_low_temperature_is_the_hard_tracker_in_camera_mode():
   scene, dets, inst = _camera_case()
   sw = _weights()
-  _, hard = tracking.track_scene_jit(gt_detections.detect, NOISE, scene, sw.hard(camera_cases.CFG))
+  _, hard = camera_tracking.track_scene_jit(gt.detect, NOISE, scene, sw.hard(camera_cases.CFG))
   soft, _ = _track_clips(sw, scene.frames, dets, inst,
                          soft_tracking.clip_resets(camera_cases.T, 100), camera_cases.CFG)
   valid = np.asarray(hard.valid)
@@ -80,7 +80,7 @@ def test_straight_through_carries_the_hard_tracks_at_any_temperature():
   scene, dets, inst = _camera_case(noisy=True)
   sw = _weights(alpha=0.01, beta=0.1, delta=1.0, u=20.0, temperature=1.0)
   sw = sw.replace(straight_through=True)
-  _, hard = tracking.track_scene_jit(gt_detections.detect, STUDY_NOISE, scene,
+  _, hard = camera_tracking.track_scene_jit(gt.detect, STUDY_NOISE, scene,
                                      sw.hard(camera_cases.CFG))
   soft, _ = _track_clips(sw, scene.frames, dets, inst,
                          soft_tracking.clip_resets(camera_cases.T, 100), camera_cases.CFG)
@@ -121,10 +121,10 @@ def _two_camera_case():
 
 def test_low_temperature_is_the_hard_tracker_in_scene_mode():
   scene, dets, inst = _two_camera_case()
-  cfg = tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
+  cfg = camera_tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
                                          track_thresh=0.1)
   sw = _weights(beta=0.1, delta=1.0, u=1e3, smooth=(0.4, 0.3))   # and the smoothing gains
-  track = functools.partial(scene_tracking.track_scene, file_detections.replay,
+  track = functools.partial(scene_tracking.track_scene, file.replay,
                             merge_rule='ray')
   _, hard = jax.jit(track)(None, scene, sw.hard(cfg))
   swap = lambda x: jnp.swapaxes(x, 0, 1)                                 # [C,T] -> [T,C]
@@ -189,7 +189,7 @@ def _scene_losses(gains, reset):
   off = jnp.asarray(sign[..., None] * np.asarray([0.3, 0.0, 0.2]), jnp.float32)   # [T,1,K,3]
   noisy = jax.tree.map(swap, dets)
   noisy = noisy.replace(location=noisy.location + off, velocity=noisy.velocity + off)
-  cfg = tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
+  cfg = camera_tracking.TrackConfig.from_config({}, num_slots=8, max_age=2, new_thresh=0.3,
                                          track_thresh=0.1)
   sw = _weights(alpha=0.01, beta=0.5, delta=1.0, u=10.0, temperature=1.0)
   sw = sw.replace(smooth_location=gains[0], smooth_velocity=gains[1])
@@ -240,8 +240,8 @@ def test_clip_terms_targets():
 def test_max_cost_gates_every_hard_matcher():
   scene, dets, _ = _camera_case()
   at = lambda tree, t: jax.tree.map(lambda x: x[t], tree)
-  state = tracking.init_state(camera_cases.M, camera_cases.HW)
-  update = jax.jit(tracking.update)
+  state = camera_tracking.init_state(camera_cases.M, camera_cases.HW)
+  update = jax.jit(camera_tracking.update)
   for t in range(4):
     state, _ = update(state, at(dets, t), at(scene.frames, t), camera_cases.CFG)
   d = at(dets, 4)
@@ -278,7 +278,7 @@ def synth_train(synth_nusc):
 
 def test_clip_fit_lowers_the_loss_and_drives_the_hard_tracker(synth_train):
   noise = dict(center_px=8.0, depth_m=1.5, velocity_mps=0.5, drop=0.1, fp=1.0)
-  cfg = tracking.TrackConfig.from_config({}, num_slots=32)
+  cfg = camera_tracking.TrackConfig.from_config({}, num_slots=32)
   data = clip_association.labelled(synth_train, noise, (100,), 'camera', 3)
   fit = clip_association.fit(data, cfg, 'camera', clip_frames=4, steps=40, lr=0.1)
   assert fit['loss_last'] < 0.8 * fit['loss_first']
@@ -286,5 +286,5 @@ def test_clip_fit_lowers_the_loss_and_drives_the_hard_tracker(synth_train):
   # Noise 8 px per centre: the fit must leave alpha's start (1e-2) for a smaller weight.
   assert fit['alpha'] < 8e-3
   hard = cfg.replace(**{k: jnp.float32(fit[k]) for k in ('alpha', 'beta', 'delta', 'max_cost')})
-  m = association_study.scores(synth_train, hard, gt_detections.Noise.create(seed=0, **noise))
+  m = association_study.scores(synth_train, hard, gt.Noise.create(seed=0, **noise))
   assert m['amota'] > 0.2

@@ -1,10 +1,10 @@
-"""The association study (eval/studies/association.py, `cftrack study ...`) on the small synth
+"""The association study (studies/association.py, `cftrack study ...`) on the small synth
 world.
 
 The ground truth it feeds (`cftrack track --detections gt`'s path) must be what the devkit
 evaluates in the camera's view, by the devkit's own functions; a tiny study must run end to end
 and give a finite AMOTA for every reported variant; its tables must be the association variants
-of eval/studies/ablation.py at the study config's weights; the selection rule, the run cache
+of cftrack_jax/evaluation/ablation.py at the study config's weights; the selection rule, the run cache
 and the command line are checked by hand. That its scores are the devkit's own is
 tests/test_evaluate.py's (`evaluate_tracking` with a precomputed, restricted ground truth).
 """
@@ -14,14 +14,14 @@ from __future__ import annotations
 import json
 import math
 
-import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.geometry_utils import BoxVisibility
+import pytest
 
-from configs.studies import association as study_config
 from cftrack_jax import cli
-from eval.studies import ablation
-from eval.studies import association as ab
+from cftrack_jax.evaluation import ablation
+from studies import association as ab
+from studies.configs import association as study_config
 
 
 @pytest.fixture(scope='module')
@@ -146,7 +146,7 @@ def test_cli_study_flags_parse():
   args = parse(['study', 'association', '--synth', 'runs/x', '--real', '', '--seeds', '0,1',
                 '--search-seeds', '2', '--betas', '0,4', '--deltas', '0', '--ages', '1',
                 '--grid', 'full', '--out', 'o.json'])
-  assert args.study == 'association' and args.study_module == 'eval.studies.association'
+  assert args.study == 'association' and args.study_module == 'studies.association'
   assert args.synth == 'runs/x' and args.real == '' and args.grid == 'full'
   assert args.betas == (0.0, 4.0) and args.seeds == (0, 1) and args.out == 'o.json'
   scfg = ab.study_config_of(args)

@@ -16,18 +16,26 @@ import sys
 
 import cv2
 import numpy as np
-import pytest
 from nuscenes.eval.detection.config import config_factory
 from nuscenes.eval.detection.evaluate import DetectionEval
 from nuscenes.eval.detection.utils import category_to_detection_name
-from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
-from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box, view_points
+from nuscenes.utils.data_classes import LidarPointCloud
+from nuscenes.utils.data_classes import RadarPointCloud
+from nuscenes.utils.geometry_utils import BoxVisibility
+from nuscenes.utils.geometry_utils import points_in_box
+from nuscenes.utils.geometry_utils import view_points
 from nuscenes.utils.splits import create_splits_scenes
 from pyquaternion import Quaternion
+import pytest
 
-from cftrack_jax.data import synth, synth_radar, synth_render, synth_world
 from cftrack_jax.cli import main as cli_main
-from tests.conftest import CAMERAS6, ROOT, SYNTH_KW
+from cftrack_jax.data import synth
+from cftrack_jax.data.synth import radar as synth_radar
+from cftrack_jax.data.synth import render
+from cftrack_jax.data.synth import world as synth_world
+from tests.conftest import CAMERAS6
+from tests.conftest import ROOT
+from tests.conftest import SYNTH_KW
 
 ALL_STATES = dict(invalid_states=list(range(18)), dynprop_states=list(range(8)),
                   ambig_states=list(range(5)))  # RadarPointCloud.from_file keeps every point
@@ -181,8 +189,8 @@ def test_projected_centres_fall_on_rendered_objects(synth_root, synth_nusc, worl
       continue
     if i not in renderers:
       cs = nusc.get('calibrated_sensor', sd['calibrated_sensor_token'])
-      cam = synth_render.camera_from_record('CAM_FRONT', cs)
-      renderers[i] = (synth_render.Renderer(worlds[i], [cam], SYNTH_KW['seed'], i), cam)
+      cam = render.camera_from_record('CAM_FRONT', cs)
+      renderers[i] = (render.Renderer(worlds[i], [cam], SYNTH_KW['seed'], i), cam)
     renderer, cam = renderers[i]
     background, _, _ = renderer.render(cam, 0.5 * k, k, objects=False)
     img = cv2.imread(path).astype(float)
@@ -293,13 +301,13 @@ def test_radar_pcd_header_matches_real(synth_root, real_root):
 
 def test_near_plane_clipping():
   quad = np.array([[-1.0, 0.0, -2.0], [1.0, 0.0, -2.0], [1.0, 0.0, 4.0], [-1.0, 0.0, 4.0]])
-  clipped = synth_render._clip_near(quad)
-  assert np.all(clipped[:, 2] >= synth_render.Z_NEAR - 1e-12) and len(clipped) == 4
-  np.testing.assert_allclose(sorted(set(clipped[:, 2].round(9))), [synth_render.Z_NEAR, 4.0])
-  assert len(synth_render._clip_near(quad - [0, 0, 10])) == 0
+  clipped = render._clip_near(quad)
+  assert np.all(clipped[:, 2] >= render.Z_NEAR - 1e-12) and len(clipped) == 4
+  np.testing.assert_allclose(sorted(set(clipped[:, 2].round(9))), [render.Z_NEAR, 4.0])
+  assert len(render._clip_near(quad - [0, 0, 10])) == 0
   # An object beside the camera, half behind it, covers only the image side it is on.
   world = synth_world.build_world(0, 3, 0)
-  cam = synth_render.camera_from_record('CAM_FRONT', synth.camera_calibration('CAM_FRONT'))
+  cam = render.camera_from_record('CAM_FRONT', synth.camera_calibration('CAM_FRONT'))
   ego_xy, ego_yaw, _, _ = world.ego_at(0.0)
   fwd = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
   left = np.array([-fwd[1], fwd[0]])
@@ -309,9 +317,9 @@ def test_near_plane_clipping():
   world.paths[1, :, 2] = ego_yaw
   world.paths[2:, :, :2] = ego_xy - 50 * fwd  # everything else far behind
   world.scenery = world.scenery[:0]
-  img, visible, full = synth_render.Renderer(world, [cam], 0, 0).render(cam, 0.0, 0)
+  img, visible, full = render.Renderer(world, [cam], 0, 0).render(cam, 0.0, 0)
   assert visible[0] > 0 and visible[0] == full[0] and visible[1:].sum() == 0
-  empty, _, _ = synth_render.Renderer(world, [cam], 0, 0).render(cam, 0.0, 0, objects=False)
+  empty, _, _ = render.Renderer(world, [cam], 0, 0).render(cam, 0.0, 0, objects=False)
   changed = np.abs(img.astype(int) - empty).sum(-1) > 60
   cols = np.flatnonzero(changed.any(0))
   assert cols.min() > cam.K[0, 2]  # a car on the right never wraps to the left half
@@ -341,8 +349,8 @@ def test_deterministic_and_cli(tmp_path):
 
 def test_other_cameras_render(tmp_path):
   world = synth_world.build_world(0, 3, 1)
-  cams = [synth_render.camera_from_record(c, synth.camera_calibration(c)) for c in synth.CAMERAS]
-  renderer = synth_render.Renderer(world, cams, 1, 0)
+  cams = [render.camera_from_record(c, synth.camera_calibration(c)) for c in synth.CAMERAS]
+  renderer = render.Renderer(world, cams, 1, 0)
   seen = 0
   for cam in cams:
     img, visible, full = renderer.render(cam, 1.0, 2)

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import synthetic_small
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import targets as T
 
 INPUT_HW = (128, 224)

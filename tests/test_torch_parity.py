@@ -1,6 +1,6 @@
 """PyTorch checkpoints -> CFTrackNet, proved against an independent PyTorch CenterFusion.
 
-eval/bench/torch_centerfusion.py rebuilds CenterFusion's / CenterTrack's DLASeg module for
+benchmarks/torch_centerfusion.py rebuilds CenterFusion's / CenterTrack's DLASeg module for
 module (the reference's state-dict keys). A randomised torch model is saved the way the
 reference's save_model does (zip or legacy format, with or without DataParallel's `module.`
 prefix and the optimizer), read back with the torch-free `torch_file.load`, converted by
@@ -33,18 +33,19 @@ torch = pytest.importorskip('torch')
 import jax
 import jax.numpy as jnp
 
-from configs import paper_nuscenes
-from cftrack_jax import decode
-from cftrack_jax import import_weights
-from cftrack_jax import torch_file
-from cftrack_jax import types
+from benchmarks import torch_centerfusion as tcf
+from benchmarks import torch_forward as torch_bench
+from cftrack_jax.configs import paper_nuscenes
+from cftrack_jax.core import types
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import pipeline
+from cftrack_jax.evaluation import track as track_app
+from cftrack_jax.interop import import_weights
+from cftrack_jax.interop import torch_file
+from cftrack_jax.model import decode
 from cftrack_jax.model import network
-from eval import track as track_app
-from eval.bench import torch_centerfusion as tcf
-from eval.bench import torch_forward as torch_bench
+
 # pylint: enable=g-import-not-at-top,wrong-import-position
 
 pytestmark = pytest.mark.torch
@@ -57,7 +58,7 @@ TINY = dict(channels=(4, 8, 16, 32, 64, 128), head_conv=16)   # the DLA-34 layou
 
 # ------------------------------------------------------------------------------ helpers
 def make_config(node: str, track: bool, input_wh=PARITY_WH, image_wh=None, tiny=False):
-  """configs/paper_nuscenes.py at a small input; image_wh defaults to the input (the full-res
+  """cftrack_jax/configs/paper_nuscenes.py at a small input; image_wh defaults to the input (the full-res
   image of network.dummy_inputs' calib)."""
   cfg = paper_nuscenes.get_config()
   d, m = cfg.data, cfg.model

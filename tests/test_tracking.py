@@ -4,22 +4,24 @@ from __future__ import annotations
 
 import types as pytypes
 
+from hypothesis import given
+from hypothesis import settings
+from hypothesis import strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
 
-from cftrack_jax import geometry
-from cftrack_jax import gt_detections
-from cftrack_jax import tracking
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
+from cftrack_jax.detections import gt
+from cftrack_jax.tracking import camera as camera_tracking
 
 T, O, M, HW = 8, 8, 12, (32, 64)
 CALIB = np.array([[800.0, 0, 800, 0], [0, 800, 450, 0], [0, 0, 1, 0]], np.float32)
-CFG = tracking.TrackConfig.from_config({}, num_slots=M, max_age=1, new_thresh=0.3,
+CFG = camera_tracking.TrackConfig.from_config({}, num_slots=M, max_age=1, new_thresh=0.3,
                                        track_thresh=0.1)
-NOISY = gt_detections.Noise.create(center_px=3.0, depth_m=0.5, velocity_mps=0.3, drop=0.2, fp=2,
+NOISY = gt.Noise.create(center_px=3.0, depth_m=0.5, velocity_mps=0.3, drop=0.2, fp=2,
                                    seed=1, num_fp_slots=4)
 
 
@@ -55,7 +57,7 @@ def synthetic_records(seed, n_frames=T, n_obj=O):
 
 
 def scene_of(seed, num_frames=T, n_frames=T, id_base=0):
-  return gt_detections.gt_scene(synthetic_records(seed, n_frames), HW, num_frames=num_frames,
+  return gt.gt_scene(synthetic_records(seed, n_frames), HW, num_frames=num_frames,
                                 id_base=id_base, index_base=seed * 1000)
 
 
@@ -66,8 +68,8 @@ def tree_equal(a, b):
 
 def test_scan_equals_python_loop():
   scene = scene_of(3)
-  s_scan, o_scan = tracking.track_scene_jit(gt_detections.detect, NOISY, scene, CFG)
-  s_loop, o_loop = tracking.track_scene_loop(gt_detections.detect, NOISY, scene, CFG)
+  s_scan, o_scan = camera_tracking.track_scene_jit(gt.detect, NOISY, scene, CFG)
+  s_loop, o_loop = camera_tracking.track_scene_loop(gt.detect, NOISY, scene, CFG)
   assert tree_equal(o_scan, o_loop)
   assert tree_equal(s_scan, s_loop)
   assert int(np.asarray(o_scan.valid).sum()) > T  # something was tracked
@@ -78,29 +80,29 @@ def _stack_cameras(*scenes):
 
 
 def test_padded_frames_are_no_ops_and_no_recompilation():
-  fn = tracking.track_scenes_jit
+  fn = camera_tracking.track_scenes_jit
   padded = scene_of(5, num_frames=T, n_frames=T - 3)    # 3 padding frames at the end
   before = fn._cache_size()
-  state_p, out_p = fn(gt_detections.detect, NOISY, _stack_cameras(padded, scene_of(6)), CFG)
-  fn(gt_detections.detect, NOISY, _stack_cameras(scene_of(7), scene_of(8)), CFG)
+  state_p, out_p = fn(gt.detect, NOISY, _stack_cameras(padded, scene_of(6)), CFG)
+  fn(gt.detect, NOISY, _stack_cameras(scene_of(7), scene_of(8)), CFG)
   assert fn._cache_size() == before + 1                  # one compile for both batches
   assert not np.asarray(out_p.valid)[0, 0, T - 3:].any()
   # The padded scene's final state is the state after its last real frame (python loop).
-  state = tracking.init_state(M, HW, padded.id_base)
+  state = camera_tracking.init_state(M, HW, padded.id_base)
   for t in range(T - 3):
     frame, extra = jax.tree.map(lambda x, t=t: x[t], (padded.frames, padded.extra))
-    state, out = tracking.step_jit(gt_detections.detect, NOISY, state, frame, extra, CFG)
+    state, out = camera_tracking.step_jit(gt.detect, NOISY, state, frame, extra, CFG)
     assert tree_equal(jax.tree.map(lambda x, t=t: x[0, 0, t], out_p), out)
   assert tree_equal(jax.tree.map(lambda x: x[0, 0], state_p), state)
 
 
 def test_cameras_draw_disjoint_ids():
-  scenes = [scene_of(9, id_base=int(tracking.camera_id_base(c))) for c in range(2)]
-  _, out = tracking.track_scenes_jit(gt_detections.detect, NOISY, _stack_cameras(*scenes), CFG)
+  scenes = [scene_of(9, id_base=int(camera_tracking.camera_id_base(c))) for c in range(2)]
+  _, out = camera_tracking.track_scenes_jit(gt.detect, NOISY, _stack_cameras(*scenes), CFG)
   ids = [set(np.asarray(out.id)[0, c][np.asarray(out.valid)[0, c]].tolist()) for c in range(2)]
   assert ids[0] and ids[1] and not ids[0] & ids[1]
-  assert all(1 <= i < tracking.ID_BLOCK for i in ids[0])
-  assert all(tracking.ID_BLOCK < i < 2 * tracking.ID_BLOCK for i in ids[1])
+  assert all(1 <= i < camera_tracking.ID_BLOCK for i in ids[0])
+  assert all(camera_tracking.ID_BLOCK < i < 2 * camera_tracking.ID_BLOCK for i in ids[1])
 
 
 @jax.jit
@@ -119,11 +121,11 @@ def _random_run(key):
         dim=jnp.ones((k, 3)), rot_y=jnp.zeros(k), velocity=jnp.zeros((k, 3)),
         attribute=jnp.full((k,), -1), location=jnp.ones((k, 3)),
         valid=jax.random.uniform(ks[5], (k,)) < 0.8)
-  frame = gt_detections.blank_frame(CALIB, np.eye(4), np.eye(4), 0.0, (1600, 900), HW)
+  frame = gt.blank_frame(CALIB, np.eye(4), np.eye(4), 0.0, (1600, 900), HW)
   frame = jax.tree.map(jnp.asarray, frame)
   def body(state, key):
-    return tracking.update(state, frame_dets(key), frame, CFG)
-  return jax.lax.scan(body, tracking.init_state(M, HW), jax.random.split(key, T))
+    return camera_tracking.update(state, frame_dets(key), frame, CFG)
+  return jax.lax.scan(body, camera_tracking.init_state(M, HW), jax.random.split(key, T))
 
 
 @settings(max_examples=25, deadline=None, derandomize=True)
@@ -161,18 +163,18 @@ def _one_det(center, score, cls=0, wh=40.0, depth=20.0, velocity=(0.0, 0.0, 0.0)
       location=loc, valid=valid)
 
 
-_update = jax.jit(tracking.update)
-HAND_CFG = tracking.TrackConfig.from_config({}, num_slots=4, max_age=2, new_thresh=0.5,
+_update = jax.jit(camera_tracking.update)
+HAND_CFG = camera_tracking.TrackConfig.from_config({}, num_slots=4, max_age=2, new_thresh=0.5,
                                             track_thresh=0.1, propagate=True)
 
 
 def _frame(t, valid=True):
-  return gt_detections.blank_frame(CALIB, np.eye(4), np.eye(4), t, (1600, 900), HW, valid=valid)
+  return gt.blank_frame(CALIB, np.eye(4), np.eye(4), t, (1600, 900), HW, valid=valid)
 
 
 def test_lifecycle_hand_case():
   cfg = HAND_CFG.replace(propagate=False)
-  s = tracking.init_state(4, HW, id_base=0)
+  s = camera_tracking.init_state(4, HW, id_base=0)
   # A low-score detection opens nothing; a confident one opens id 1.
   s, out = _update(s, _one_det((800, 450), 0.3), _frame(0.0), cfg)
   assert not np.asarray(out.valid).any() and int(s.next_id) == 1
@@ -197,7 +199,7 @@ def test_lifecycle_hand_case():
 
 def test_propagation_moves_coasting_tracks():
   cfg = HAND_CFG
-  s = tracking.init_state(4, HW)
+  s = camera_tracking.init_state(4, HW)
   s, _ = _update(s, _one_det((800, 450), 0.9, velocity=(2.0, 0.0, -4.0)), _frame(0.0), cfg)
   j = int(np.argmax(np.asarray(s.id) >= 0))
   loc0 = np.asarray(s.location[j])
@@ -210,13 +212,13 @@ def test_propagation_moves_coasting_tracks():
 
 
 def test_render_pre_hm_matches_centertrack_drawing():
-  s = tracking.init_state(4, HW)
+  s = camera_tracking.init_state(4, HW)
   s = s.replace(id=jnp.asarray([1, 2, 3, -1]), active=jnp.asarray([1, 0, 1, 0]),
                 score=jnp.asarray([0.9, 0.9, 0.05, 0.9]),
                 bbox=jnp.asarray([[410.0, 310, 905, 712], [0, 0, 100, 100],
                                   [1000, 100, 1200, 300], [0, 0, 50, 50]]))
   frame = _frame(0.0)
-  hm = np.asarray(tracking.render_pre_hm(s, frame.trans_input, HW, 0.1))[..., 0]
+  hm = np.asarray(camera_tracking.render_pre_hm(s, frame.trans_input, HW, 0.1))[..., 0]
   # NumPy reference (CenterTrack _get_additional_inputs + draw_umich_gaussian) for track 0 only
   # (the box is chosen away from integer centres and sizes, where float rounding would decide).
   corners = geometry.affine_transform(np.array([[410.0, 310], [905, 712]]), frame.trans_input)
@@ -237,21 +239,21 @@ def test_render_pre_hm_matches_centertrack_drawing():
 
 def test_bad_config_is_refused():
   with pytest.raises(ValueError, match='gate'):
-    tracking.TrackConfig.from_config({'gate': 'iou'})
+    camera_tracking.TrackConfig.from_config({'gate': 'iou'})
   with pytest.raises(ValueError, match='radius'):
-    tracking.TrackConfig.from_config({'gate': 'radius'})
+    camera_tracking.TrackConfig.from_config({'gate': 'radius'})
   with pytest.raises(ValueError, match='unknown noise'):
-    gt_detections.Noise.parse('center=3')
+    gt.Noise.parse('center=3')
 
 
-_detect = jax.jit(gt_detections.detect)
+_detect = jax.jit(gt.detect)
 
 
 def test_gt_detections_noise_semantics():
   scene = scene_of(11)
   frame, extra = jax.tree.map(lambda x: x[3], (scene.frames, scene.extra))
   b, prev = extra.boxes, extra.pre_boxes
-  clean = _detect(gt_detections.Noise.create(num_fp_slots=4), frame, None, None, extra)
+  clean = _detect(gt.Noise.create(num_fp_slots=4), frame, None, None, extra)
   valid = np.asarray(clean.valid)
   assert valid.sum() == b.mask.sum()
   tid = b.track_id
@@ -259,10 +261,10 @@ def test_gt_detections_noise_semantics():
     i = int(np.nonzero(np.isclose(b.center, clean.center[k]).all(1) & b.mask)[0][0])
     np.testing.assert_allclose(clean.location[k], b.location[i], rtol=1e-6)
     j = np.nonzero((prev.track_id == tid[i]) & prev.mask)[0]
-    want = prev.center[j[0]] - b.center[i] if len(j) else np.full(2, gt_detections.NEW_SHIFT)
+    want = prev.center[j[0]] - b.center[i] if len(j) else np.full(2, gt.NEW_SHIFT)
     np.testing.assert_allclose(clean.tracking[k], want, rtol=1e-5, atol=1e-3)
   assert np.all(np.diff(np.asarray(clean.score)[valid]) <= 0)         # descending scores
-  gone = _detect(gt_detections.Noise.create(drop=1.0, fp=4.0, num_fp_slots=4), frame, None,
+  gone = _detect(gt.Noise.create(drop=1.0, fp=4.0, num_fp_slots=4), frame, None,
                  None, extra)
   assert int(np.asarray(gone.valid).sum()) == 4                       # only the false boxes
   assert np.all(np.asarray(gone.score)[np.asarray(gone.valid)] < 0.9)
@@ -282,7 +284,7 @@ A, B, C, D, E, F = ((200 + 200 * i, 450) for i in range(6))
 
 def test_births_take_the_longest_unseen_coasting_slot_and_are_counted():
   cfg = HAND_CFG.replace(num_slots=3, max_age=10, propagate=False)
-  s = tracking.init_state(3, HW)
+  s = camera_tracking.init_state(3, HW)
   ids_at = lambda s, *where: [int(np.asarray(s.id)[np.argmin(np.abs(np.asarray(s.center)[:, 0]
                                                                     - w[0]))]) for w in where]
   lost = lambda out: (int(out.lost.births), int(out.lost.evicted))
@@ -310,8 +312,8 @@ def test_a_pool_with_room_evicts_nothing():
   """The scan on the moving objects with a pool larger than they need: no count, and the
   outputs equal those of a pool twice as large (the free slots are filled in the same order)."""
   scene = scene_of(5)
-  _, out = tracking.track_scene_jit(gt_detections.detect, NOISY, scene, CFG)
-  _, big = tracking.track_scene_jit(gt_detections.detect, NOISY, scene,
+  _, out = camera_tracking.track_scene_jit(gt.detect, NOISY, scene, CFG)
+  _, big = camera_tracking.track_scene_jit(gt.detect, NOISY, scene,
                                     CFG.replace(num_slots=2 * M))
   assert not np.asarray(out.lost.births).any() and not np.asarray(out.lost.evicted).any()
   for name in ('id', 'score', 'location'):
@@ -322,36 +324,36 @@ def test_a_pool_with_room_evicts_nothing():
 
 
 def test_noise_false_boxes_get_the_slots_they_need():
-  assert gt_detections.Noise.parse('fp=1').num_fp_slots == gt_detections.MIN_FP_SLOTS
-  assert gt_detections.Noise.parse('fp=500').num_fp_slots == 1000
+  assert gt.Noise.parse('fp=1').num_fp_slots == gt.MIN_FP_SLOTS
+  assert gt.Noise.parse('fp=500').num_fp_slots == 1000
   scene = scene_of(11)
   frame, extra = jax.tree.map(lambda x: x[3], (scene.frames, scene.extra))
-  many = _detect(gt_detections.Noise.parse('fp=40,drop=1'), frame, None, None, extra)
+  many = _detect(gt.Noise.parse('fp=40,drop=1'), frame, None, None, extra)
   assert 20 < int(np.asarray(many.valid).sum()) < 60          # ~Binomial(80, 1/2), not 8
   with pytest.raises(ValueError, match='do not fit 8'):
-    gt_detections.Noise.create(fp=9.0, num_fp_slots=8)
+    gt.Noise.create(fp=9.0, num_fp_slots=8)
   for bad in ('center_px=nan', 'depth_m=inf', 'fp=nan', 'seed=nan', 'seed=1.5'):
     with pytest.raises(ValueError, match=bad.split('=')[0]):
-      gt_detections.Noise.parse(bad)
+      gt.Noise.parse(bad)
 
 
 def _overflowing(noise, frame, pre_hm, pre_image, extra):
-  """gt_detections.detect, saying that 3 more detections did not fit its K slots."""
-  return gt_detections.detect(noise, frame, pre_hm, pre_image, extra), jnp.int32(3)
+  """gt.detect, saying that 3 more detections did not fit its K slots."""
+  return gt.detect(noise, frame, pre_hm, pre_image, extra), jnp.int32(3)
 
 
 def test_a_detectors_overflow_is_counted_on_every_real_frame():
   padded = scene_of(5, num_frames=T, n_frames=T - 3)    # 3 padding frames at the end
-  _, out = tracking.track_scene_jit(_overflowing, NOISY, padded, CFG)
+  _, out = camera_tracking.track_scene_jit(_overflowing, NOISY, padded, CFG)
   np.testing.assert_array_equal(np.asarray(out.lost.detections), [3] * (T - 3) + [0] * 3)
-  # The rest is the plain detector's tracking.
-  _, plain = tracking.track_scene_jit(gt_detections.detect, NOISY, padded, CFG)
+  # The rest is the plain detector's camera_tracking.
+  _, plain = camera_tracking.track_scene_jit(gt.detect, NOISY, padded, CFG)
   assert tree_equal(out.replace(lost=plain.lost), plain)
 
 
 def test_capacity_warnings_name_the_scenes_and_the_key():
-  from configs import synthetic_small  # pylint: disable=g-import-not-at-top
-  from eval import track as track_lib  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.evaluation import track as track_lib  # pylint: disable=g-import-not-at-top
   lost = {'scene-1': dict.fromkeys(track_lib.CAPACITIES, 0),
           'scene-2': dict.fromkeys(track_lib.CAPACITIES, 0)}
   assert not track_lib.capacity_warnings(lost, synthetic_small.get_config())

@@ -20,8 +20,12 @@ import time
 import numpy as np
 import pytest
 
+from cftrack_jax.core import config_util
+from cftrack_jax.training import checkpoint
+from cftrack_jax.training import metrics
+from cftrack_jax.training import sharding
+from cftrack_jax.training import trainer
 from tests import toy_task
-from train import checkpoint, config_util, metrics, sharding, trainer
 
 # One xdist worker runs this module (`--dist loadgroup`), so the shared runs start once.
 pytestmark = pytest.mark.xdist_group('train')
@@ -250,7 +254,7 @@ def test_bad_command_lines_are_rejected(tmp_path):
 
 
 def test_lr_boundaries_epochs_and_fractions():
-  from train import state  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.training import state  # pylint: disable=g-import-not-at-top
   assert state.lr_boundaries((50,), total_steps=600, steps_per_epoch=10) == [500]
   assert state.lr_boundaries((0.5, 90), total_steps=1000, steps_per_epoch=5) == [450, 500]
   schedule = state.make_schedule(1.0, [3, 5])
@@ -340,7 +344,7 @@ def test_data_counts_are_logged_and_warned_about(tmp_path, capsys):
 
 def _cftrack_run(cfg, workdir):
   """Two CFTrack steps of batch 2 (logged each), no validation; (train records, stderr)."""
-  from train import cftrack_task  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.training import cftrack_task  # pylint: disable=g-import-not-at-top
   cfg.batch_size, cfg.total_steps = 2, 2
   cfg.train.log_every, cfg.train.checkpoint_every, cfg.train.eval_every = 1, 100, 0
   task = dataclasses.replace(cftrack_task.make_task(cfg), eval_fn=None, make_val_batches=None)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from cftrack_jax.data import pipeline
-from train import cftrack_task
-from train import sharding
-from train import trainer
+from cftrack_jax.training import cftrack_task
+from cftrack_jax.training import sharding
+from cftrack_jax.training import trainer
 
 
 @pytest.fixture(scope='module')

@@ -13,9 +13,10 @@ import json
 import cv2
 import imageio.v3 as iio
 import numpy as np
-import pytest
-from nuscenes.utils.geometry_utils import BoxVisibility, view_points
+from nuscenes.utils.geometry_utils import BoxVisibility
+from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
+import pytest
 
 from cftrack_jax import viz
 from cftrack_jax.viz import cli as viz_cli

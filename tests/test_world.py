@@ -1,4 +1,4 @@
-"""cftrack_jax/world.py: world-frame geometry and cross-camera duplicate merging.
+"""cftrack_jax/tracking/world.py: world-frame geometry and cross-camera duplicate merging.
 
 Checked against the nuScenes devkit on the real six-camera fixture (scene-0916, CC BY-NC-SA
 4.0, never copied into this repository; $CFTRACK_NUSCENES_REAL_6CAM, defaulting to
@@ -16,15 +16,15 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.geometry_utils import BoxVisibility
 from pyquaternion import Quaternion
+import pytest
 
-from cftrack_jax import file_detections
-from cftrack_jax import geometry
-from cftrack_jax import types
-from cftrack_jax import world
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
+from cftrack_jax.detections import file
+from cftrack_jax.tracking import world
 
 REAL_6CAM_DEFAULT = (pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures'
                      / 'nuscenes_real_6cam')
@@ -269,7 +269,7 @@ def test_project_boxes_matches_frame_detections(annotations):
       results.append(dict(translation=list(rec['loc_g'][i]), size=[w, l, h],
                           rotation=list(q.elements), detection_name='car',
                           detection_score=1.0 - i / (2 * n)))
-    dets = file_detections.frame_detections(results, rec['calib'], rec['c2g'], np.eye(4),
+    dets = file.frame_detections(results, rec['calib'], rec['c2g'], np.eye(4),
                                             np.array(IMAGE_WH), k=n)
     loc, rot_y, _ = world.world_to_camera(rec['loc_g'], rec['yaw_g'], rec['vel_g'], rec['c2g'])
     p = world.project_boxes(loc, rec['dim'], rot_y, rec['calib'], IMAGE_WH, near=0.5)

@@ -7,7 +7,7 @@ index), and host h of H reads examples [b B + h B / H, b B + (h + 1) B / H) of g
 the global batches are the same however many hosts split them. The iterator's whole state is the
 index of the next batch, exactly the get_state / set_state contract of grain's iterators.
 
-Also a config file (get_config: configs/synthetic_small.py plus a `toy` group) and a command line
+Also a config file (get_config: cftrack_jax/configs/synthetic_small.py plus a `toy` group) and a command line
 entry for subprocess runs:
   python -m tests.toy_task --config tests/toy_task.py --workdir W [--config.key=value ...]
 """
@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from configs import synthetic_small
-from train import trainer
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.training import trainer
 
 IMAGE = (8, 8, 3)
 

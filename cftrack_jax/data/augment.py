@@ -12,8 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 
 # CenterNet's PCA lighting statistics (ImageNet, BGR order).
 EIG_VAL = np.array([0.2141788, 0.01817699, 0.00752232], np.float32)

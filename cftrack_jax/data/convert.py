@@ -19,13 +19,12 @@ Format history:
   2  adds the boxes' `num_pts` (lidar + radar points of each annotation).
 
   cftrack convert --dataroot D --version v1.0-mini --out CACHE --cameras CAM_FRONT \
-      --config configs/synthetic_small.py
+      --config cftrack_jax/configs/synthetic_small.py
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import os
 import pathlib
@@ -34,7 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
-from cftrack_jax import types
+from cftrack_jax.core import config_util
+from cftrack_jax.core import types
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data.nuscenes_reader import DataError
 
@@ -42,18 +42,16 @@ CACHE_FORMAT = 2   # bump when the files' content changes: older caches are rebu
 META = 'meta.json'
 INDEX = 'index.json'
 STALE_TMP_S = 600   # temporary files older than this are left-overs of a killed run
-DEFAULT_CONFIG = 'configs.synthetic_small'   # a module of the installed configs package
+DEFAULT_CONFIG = 'synthetic_small'   # an installed config (cftrack_jax/configs/)
 
 
 def load_config(path: str | os.PathLike | None = None):
-  """`get_config()` of a config file (configs/X.py), or of DEFAULT_CONFIG when path is None.
+  """`get_config()` of a config (an installed config's name or a .py file), or of DEFAULT_CONFIG
+  when path is None.
 
   Raises config_util.ConfigError naming a file that does not exist or defines no get_config().
   """
-  if path is None:
-    return importlib.import_module(DEFAULT_CONFIG).get_config()
-  from train import config_util  # pylint: disable=g-import-not-at-top
-  return config_util.load_config(path)
+  return config_util.load_config(DEFAULT_CONFIG if path is None else path)
 
 
 # ----------------------------------------------------------------------------- images

@@ -33,11 +33,13 @@ from typing import Iterator, Sequence
 import numpy as np
 from nuscenes.eval.detection.utils import category_to_detection_name
 from nuscenes.utils.data_classes import RadarPointCloud
-from nuscenes.utils.geometry_utils import BoxVisibility, transform_matrix, view_points
+from nuscenes.utils.geometry_utils import BoxVisibility
+from nuscenes.utils.geometry_utils import transform_matrix
+from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 
 # The radars whose field of view overlaps each camera (CenterFusion's RADARS_FOR_CAMERA).
 RADARS_FOR_CAMERA = {

@@ -29,7 +29,7 @@ What the fixed sizes cut (`LOST`): the reader keeps at most cfg.data.max_pc rada
 nearest) and cfg.data.max_objs ground-truth boxes per frame, and every cache file records how
 many it dropped (convert's format history). Those per-frame counts travel with the data, never
 into jit: `SequenceData.lost` [T] per sequence, and `TrainIterator.counts()` per training batch,
-which the trainer sums into metrics.jsonl and warns about (train/cftrack_task.py). The target
+which the trainer sums into metrics.jsonl and warns about (cftrack_jax/training/cftrack_task.py). The target
 builder (data/targets.py) has no limit of its own: each of the O = max_objs boxes of a frame has
 its own target slot; a box that an augmentation moves off the output map is masked there, by
 design, not for want of room.
@@ -46,8 +46,8 @@ from typing import Sequence
 import grain
 import numpy as np
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 from cftrack_jax.data import augment
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
@@ -246,7 +246,7 @@ class _MakeClip(_MakeExample):
   previous frame is frame t - 1 (the first frame's, the frame before the clip, or itself at
   the start of a sequence). One augmentation for the whole clip (every frame's generator is
   seeded alike), so that positions stay comparable from frame to frame, as the tracker sees
-  them (cftrack_jax/soft_tracking.py)."""
+  them (cftrack_jax/tracking/soft.py)."""
 
   def __init__(self, seqs: list[dict], geo: Geometry, aug, clip_frames: int, train: bool = True):
     super().__init__(seqs, geo, aug, max_frame_dist=1, train=train)

@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 
 _X, _Y, _Z = types.RADAR_FIELD['x'], types.RADAR_FIELD['y'], types.RADAR_FIELD['z']
 _VX, _VZ = types.RADAR_FIELD['vx'], types.RADAR_FIELD['vz']

@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 
 # Lower/upper attribute index of each class, [num_classes, 2] (types.ATTRIBUTE_RANGE).
 _ATT_RANGE = np.array([types.ATTRIBUTE_RANGE[c] for c in types.DETECTION_CLASSES], np.int32)

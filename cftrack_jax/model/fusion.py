@@ -40,11 +40,11 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 from jax import lax
+import jax.numpy as jnp
 
-from cftrack_jax import geometry
-from cftrack_jax import types
+from cftrack_jax.core import geometry
+from cftrack_jax.core import types
 
 RUN_BLOCK = 384   # vertical runs per step of the association loop (~300 on a pillar map)
 _WORD = 32        # objects per uint32 bitset word in `last_writer`

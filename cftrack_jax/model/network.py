@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from cftrack_jax import types
+from cftrack_jax.core import types
 from cftrack_jax.model import dla
 from cftrack_jax.model import fusion
 from cftrack_jax.model import heads

@@ -21,9 +21,13 @@ video.py (pictures -> PNGs and a video), render.py (`iter_frames`, `render_scene
 (`cftrack viz`).
 """
 
-from cftrack_jax.viz.draw import PALETTE, RadarColors, track_color
-from cftrack_jax.viz.render import iter_frames, render_scene
-from cftrack_jax.viz.scene import VizError, load_results
+from cftrack_jax.viz.draw import PALETTE
+from cftrack_jax.viz.draw import RadarColors
+from cftrack_jax.viz.draw import track_color
+from cftrack_jax.viz.render import iter_frames
+from cftrack_jax.viz.render import render_scene
+from cftrack_jax.viz.scene import load_results
+from cftrack_jax.viz.scene import VizError
 
 __all__ = ['PALETTE', 'RadarColors', 'VizError', 'iter_frames', 'load_results', 'render_scene',
            'track_color']

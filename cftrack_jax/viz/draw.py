@@ -7,17 +7,20 @@ the same in every frame, every view and every run.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 import dataclasses
 import functools
 import hashlib
-from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
 from nuscenes.utils.data_classes import Box
 from nuscenes.utils.geometry_utils import view_points
 
-from cftrack_jax.viz.scene import Camera, VizError, pose_matrix, transform
+from cftrack_jax.viz.scene import Camera
+from cftrack_jax.viz.scene import pose_matrix
+from cftrack_jax.viz.scene import transform
+from cftrack_jax.viz.scene import VizError
 
 # Qualitative palette (matplotlib's tab20 without its two greys, which mean ground truth), BGR.
 _PALETTE_RGB = (

@@ -8,9 +8,9 @@ anything, then for each key frame reads the cameras and radars (scene.py), draws
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping, Sequence
 import dataclasses
 import os
-from collections.abc import Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np

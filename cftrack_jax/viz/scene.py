@@ -7,18 +7,19 @@ devkit's (`transform_matrix`, `Box.translate` / `Box.rotate`, `PointCloud.transf
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 import dataclasses
 import os
 import pathlib
-from collections.abc import Mapping, Sequence
 
 import numpy as np
-from nuscenes.utils.data_classes import Box, RadarPointCloud
+from nuscenes.utils.data_classes import Box
+from nuscenes.utils.data_classes import RadarPointCloud
 from nuscenes.utils.geometry_utils import transform_matrix
 from pyquaternion import Quaternion
 
-from cftrack_jax import results_format
 from cftrack_jax.data import nuscenes_reader
+from cftrack_jax.nuscenes import results_format
 
 # The fields of a tracked box that the pictures need (`velocity` too, when given; NaN = unknown).
 READS = ('translation', 'size', 'rotation', 'tracking_id')

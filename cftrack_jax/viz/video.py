@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 import concurrent.futures
 import os
 import pathlib
-from collections.abc import Iterable, Sequence
 
 import cv2
 import numpy as np

@@ -1,0 +1,111 @@
+"""The paper's association ablation: the five association variants, and their replay on the same
+network outputs (`cftrack eval --ablation association ...`).
+
+  pixel           CenterTrack: alpha * |p + D - p_track|^2 (beta = delta = 0)
+  pixel_depth     + beta * (d - d_track)^2
+  pixel_velocity  + delta * |v - v_track|^2
+  full            the full cost (alpha, beta, delta of the base config)
+  hungarian       the full cost, optimal assignment (optax) instead of greedy
+
+`variant_overrides` defines each variant once, on top of a base cfg.track: here the run's
+config; `cftrack study gt-ablation` and the study's table (studies/association.py) use the
+study config's (studies/configs/association.py).
+
+`cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
+to its results. The ablation replays those detections through the same scanned tracker with
+each variant, so the variants differ in nothing but the association. Each variant is exported
+(R/ablation/<variant>/tracking_results.json) and scored with the devkit's TrackingEval
+(`evaluate.evaluate_tracking`, the split's ground truth built once); the table goes into
+R/metrics.json under "ablation" and R/ablation.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+import json
+import pathlib
+
+import ml_collections
+
+from cftrack_jax.data import nuscenes_reader
+from cftrack_jax.detections import file
+from cftrack_jax.evaluation import evaluate
+from cftrack_jax.evaluation import summary
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.nuscenes import export
+from cftrack_jax.tracking import camera
+
+VARIANTS = ('pixel', 'pixel_depth', 'pixel_velocity', 'full', 'hungarian')
+COLUMNS = ('amota', 'amotp', 'mota', 'motar', 'recall', 'ids', 'frag')
+
+
+def variant_overrides(variant: str, track: Mapping) -> dict:
+  """cfg.track overrides that make `track` (a cfg.track or its dict) association `variant`.
+
+  The weights kept are track's own: pixel_depth keeps its beta, pixel_velocity its delta.
+  """
+  if variant not in VARIANTS:
+    raise ValueError(f'unknown association variant {variant!r}; expected one of {VARIANTS}')
+  return {'pixel': dict(beta=0.0, delta=0.0),
+          'pixel_depth': dict(beta=float(track['beta']), delta=0.0),
+          'pixel_velocity': dict(beta=0.0, delta=float(track['delta'])),
+          'full': {},
+          'hungarian': dict(matcher='hungarian')}[variant]
+
+
+def variant_track_config(variant: str, track: Mapping) -> camera.TrackConfig:
+  """camera.TrackConfig of one variant on top of `track` (e.g. the run's cfg.track)."""
+  return camera.TrackConfig.from_config(track, **variant_overrides(variant, track))
+
+
+def ablation_from_results(results_dir, dataroot, version: str, split: str, variants=VARIANTS,
+                          nusc=None) -> dict:
+  """Replays R/detections.npz with each variant; returns {variant: tracking metrics}.
+
+  nusc: a loaded NuScenes of (dataroot, version) (default: loaded here).
+  """
+  results_dir = pathlib.Path(results_dir)
+  run_file = results_dir / 'run.json'
+  if not (results_dir / 'detections.npz').exists() or not run_file.exists():
+    raise evaluate.ResultsError(
+        f'{results_dir}: no detections.npz / run.json: the association ablation replays the '
+        'network outputs recorded by `cftrack track --checkpoint W`')
+  run = json.loads(run_file.read_text())
+  cfg = ml_collections.ConfigDict(run['config'])
+  cfg.dataroot, cfg.version = str(dataroot), version
+  if nusc is None:
+    nusc = nuscenes_reader.load_nuscenes(version, dataroot)
+  seqs = track_lib.load_split(cfg, split)
+  recorded = track_lib.load_detections(results_dir / 'detections.npz')
+  gt = evaluate.tracking_ground_truth(nusc, split)
+  table = {}
+  for variant in variants:
+    results, _ = track_lib.track_split(cfg, seqs, file.replay, None,
+                                       run['scenes_per_batch'], extras=recorded,
+                                       track_cfg=variant_track_config(variant, cfg.track))
+    content = track_lib.results_dicts(results, seqs, kinds=('tracking',))['tracking']
+    out = results_dir / 'ablation' / variant
+    export.write_results(out / evaluate.RESULT_FILES['tracking'], content)
+    metrics, _ = evaluate.evaluate_tracking(content, nusc, split, out_dir=out, gt=gt)
+    table[variant] = {k: evaluate.tracking_section(metrics)[k] for k in COLUMNS}
+  return table
+
+
+def format_table(table: dict) -> str:
+  """Markdown table: one row per variant."""
+  rows = [[v] + [summary.cell(table[v][k], k) for k in COLUMNS] for v in table]
+  return summary.markdown_table(('association',) + COLUMNS, rows)
+
+
+def run(args) -> int:
+  """`cftrack eval --ablation association --results R ...`."""
+  table = ablation_from_results(args.results, args.dataroot, args.version, args.split)
+  results_dir = pathlib.Path(args.results)
+  metrics_path = results_dir / 'metrics.json'
+  metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+  metrics['ablation'] = table
+  metrics_path.write_text(json.dumps(metrics, indent=1) + '\n')
+  text = format_table(table)
+  (results_dir / 'ablation.md').write_text(text + '\n')
+  print(text)
+  return 0

@@ -1,5 +1,0 @@
-"""Study configs (eval/studies/, `cftrack study ...`): one Python file each, `get_config()`.
-
-Not experiment configs: they hold a study's settings (noise, seeds, grids) and the tracker
-settings it keeps fixed, not a model and its training (tests/test_configs.py checks configs/*.py).
-"""

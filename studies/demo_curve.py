@@ -1,0 +1,142 @@
+"""How far does the demo's training get, and how fast? mAP and AMOTA against training minutes.
+
+`cftrack study demo-curve --name NAME --steps S --every E [--override key=value ...]` trains the
+demo's set-up (cftrack_jax/configs/synthetic_small.py on the demo's synthetic world, or the same with the
+overrides: another resolution, width, radar off, ...) for S steps, keeping a checkpoint every E
+steps, then tracks and scores mini_val with the devkit at each of them:
+
+    step, train_minutes (the measured time of the training steps up to it), mAP, NDS, mATE,
+    AMOTA, recall, IDS
+
+into WORKDIR/NAME/curve.json (and a line per checkpoint on stdout). The learning rate drops at
+2/3 of S (the config's lr_steps), so a curve shows the whole schedule of an S-step run, not the
+early part of a longer one. The world is written once into WORKDIR/world and shared by every
+curve, as the demo's (10 scenes of about 20 key frames, CAM_FRONT, seed 0). A rerun resumes the
+training and scores only the checkpoints that curve.json does not hold yet. `--export-reference
+COMMIT` then writes the final variables as the demo's reference checkpoint (cftrack_jax/evaluation/demo.py).
+`--preset demo` uses the demo preset's world instead
+(WORKDIR/world_demo and WORKDIR/cache_demo, synth_world.PRESETS['demo']); `--dataroot D` any
+synthetic world. These are the runs behind the README's demo section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+
+from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import config_util
+from cftrack_jax.data import nuscenes_reader
+from cftrack_jax.data import synth
+from cftrack_jax.evaluation import evaluate
+from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.training import cftrack_task
+from cftrack_jax.training import metrics as metrics_lib
+from cftrack_jax.training import trainer
+
+VERSION = 'v1.0-mini'
+
+
+def _world(workdir: pathlib.Path, preset: str = 'default') -> pathlib.Path:
+  """The demo's synthetic world of `preset`, written once into WORKDIR/world[_PRESET]."""
+  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
+  data = workdir / f'world{demo.preset_suffix(preset)}'
+  if not (data / VERSION / 'scene.json').exists():
+    synth.write_dataset(data, scenes=demo.SYNTH_SCENES, samples_per_scene=demo.SYNTH_SAMPLES,
+                        cameras=('CAM_FRONT',), seed=0, preset=preset)
+  return data
+
+
+def _boxes(results_json: pathlib.Path) -> int:
+  """Number of boxes in a nuScenes results file (0 when it does not exist)."""
+  if not results_json.exists():
+    return 0
+  return sum(len(v) for v in json.loads(results_json.read_text())['results'].values())
+
+
+def _score(cfg, run: pathlib.Path, step: int, data: pathlib.Path, nusc) -> dict:
+  """Tracks and evaluates mini_val with the checkpoint of `step`."""
+  run_cfg = track_lib.run_config(str(run / 'train'), None, (), str(data), VERSION)
+  out = run / f'results_{step}'
+  track_lib.track(run_cfg, out, checkpoint=str(run / 'train'), split=cfg.data.val_split,
+                  nusc=nusc, step=step)
+  src = out
+  if not _boxes(out / 'tracking_results.json'):
+    # No track above the thresholds (an early checkpoint): the devkit refuses an empty
+    # submission, so the detections are scored alone and the tracking scores nothing found.
+    src = out / 'detection_only'
+    src.mkdir(exist_ok=True)
+    shutil.copy(out / 'detection_results.json', src / 'detection_results.json')
+  m = evaluate.evaluate(src, data, VERSION, cfg.data.val_split, out_dir=out, nusc=nusc,
+                        render=False)
+  d = m['detection']
+  t = m.get('tracking', dict(amota=0.0, recall=0.0, ids=0))
+  return dict(map=d['map'], nds=d['nds'], mate=d['mate'], amota=t['amota'], recall=t['recall'],
+              ids=t['ids'])
+
+
+def curve(workdir, name: str, steps: int, every: int, overrides=(),
+          dataroot: str | None = None, preset: str = 'default') -> list[dict]:
+  """Trains (or resumes) WORKDIR/NAME and scores each checkpoint; returns the rows.
+
+  dataroot: a synthetic world to use instead of WORKDIR/world (the tests' small one).
+  preset: without dataroot, the world preset ('default': WORKDIR/world and WORKDIR/cache;
+    'demo': WORKDIR/world_demo and WORKDIR/cache_demo).
+  """
+  workdir = pathlib.Path(workdir)
+  data = pathlib.Path(dataroot) if dataroot else _world(workdir, preset)
+  run = workdir / name
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.version = str(data), VERSION
+  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
+  cfg.cache_dir = str(workdir / f'cache{demo.preset_suffix(preset)}')
+  cfg.total_steps = steps
+  cfg.train.max_minutes = 0.0
+  cfg.train.checkpoint_every = every
+  cfg.train.keep = steps // every + 1
+  cfg = config_util.apply_overrides(cfg, [f'--config.{o}' for o in overrides])
+  trainer.train(cfg, run / 'train', cftrack_task.make_task(cfg))
+  minutes = metrics_lib.train_minutes(run / 'train' / 'metrics.jsonl', cfg.batch_size)
+  nusc = nuscenes_reader.load_nuscenes(VERSION, data)
+  head = dict(name=name, steps=steps, every=every, overrides=list(overrides), preset=preset,
+              dataroot=str(data))
+  path = run / 'curve.json'
+  done = {}   # the rows an earlier call scored with the same set-up: kept, not scored again
+  if path.exists():
+    old = json.loads(path.read_text())
+    if {k: old.get(k) for k in head} == head:
+      done = {r['step']: r for r in old['rows']}
+  rows = []
+  for step in range(every, steps + 1, every):
+    logged = [s for s in minutes if s <= step]
+    row = done.get(step) or dict(step=step,
+                                 train_minutes=minutes[max(logged)] if logged else None,
+                                 **_score(cfg, run, step, data, nusc))
+    rows.append(row)
+    print('[demo-curve]', json.dumps(row), flush=True)
+    path.write_text(json.dumps(dict(head, rows=rows), indent=1) + '\n')
+  return rows
+
+
+def export(workdir, name: str, commit: str, command: str) -> dict:
+  """The run WORKDIR/NAME's final variables and curve as the demo's reference checkpoint
+  (cftrack_jax/evaluation/demo.py export_reference); commit: the commit the run's code was at."""
+  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
+  run = pathlib.Path(workdir) / name
+  curve_json = json.loads((run / 'curve.json').read_text())
+  return demo.export_reference(run, curve_json, command, commit)
+
+
+def run(args: argparse.Namespace) -> int:
+  curve(args.workdir, args.name, args.steps, args.every, tuple(args.override),
+        dataroot=args.dataroot, preset=args.preset)
+  if args.export_reference:
+    command = (f'cftrack study demo-curve --workdir {args.workdir} --name {args.name} '
+               f'--steps {args.steps} --every {args.every} --preset {args.preset}' + ''.join(
+                   f' --override {o}' for o in args.override))
+    prov = export(args.workdir, args.name, args.export_reference, command)
+    print(f"[demo-curve] wrote the demo's reference checkpoint ({prov['bytes']} bytes, "
+          f"sha256 {prov['sha256']}) into cftrack_jax/assets/demo_reference")
+  return 0
