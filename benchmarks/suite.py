@@ -32,6 +32,8 @@ import platform
 import time
 from typing import Any
 
+from cftrack_jax.core import errors
+
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 _CONFIGS = ROOT / 'configs'
 # name -> (module, function, keyword arguments of the full run, of the --quick run). Arguments a
@@ -66,7 +68,7 @@ def median_ms(fn: Callable[[], object], repeats: int) -> float:
   return 1e3 * float(np.median(times))
 
 
-class BenchError(ValueError):
+class BenchError(errors.CftrackError, ValueError):
   """An unknown benchmark name or a benchmark that returned something other than flat figures."""
 
 

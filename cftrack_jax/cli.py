@@ -2,9 +2,10 @@
 
 Each subcommand's work lives in its module's `run(args) -> int`; this file only parses flags and
 imports that module lazily, so `cftrack synth` never pays for importing JAX. The project's own
-errors (bad input: a data file, config, checkpoint or results file; see _ERRORS) raised by any
-subcommand are printed here as one line, `cftrack <command>: error: <message>`, with exit status
-2; `cftrack --debug <command> ...` shows their traceback instead.
+errors (bad input: a data file, config, checkpoint or results file; any
+cftrack_jax.core.errors.CftrackError) raised by any subcommand are printed here as one line,
+`cftrack <command>: error: <message>`, with exit status 2; `cftrack --debug <command> ...` shows
+their traceback instead.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import argparse
 import importlib
 import sys
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import interrupts
 
 # subcommand -> (module whose run(args) does the work, one-line help)
@@ -47,25 +49,6 @@ _STUDIES = {
     'capacity': ('studies.capacity', "scene mode's track pool: num_slots x max_age on "
                  'six-camera ground truth, noise-free and noisy, with what each pool lost'),
 }
-# The project's error types (module, class name): bad input, printed as one line. Only a class
-# whose module is imported can have been raised, so none is imported to catch it.
-_ERRORS = (
-    ('cftrack_jax.data.nuscenes_reader', 'DataError'),
-    ('cftrack_jax.detections.file', 'DetectionsFileError'),
-    ('cftrack_jax.nuscenes.export', 'ExportError'),
-    ('cftrack_jax.viz', 'VizError'),
-    ('cftrack_jax.core.config_util', 'ConfigError'),
-    ('cftrack_jax.training.checkpoint', 'CheckpointError'),
-    ('cftrack_jax.training.trainer', 'TrainError'),
-    ('cftrack_jax.evaluation.track', 'TrackError'),
-    ('cftrack_jax.nuscenes.validate', 'ResultsError'),
-    ('benchmarks.suite', 'BenchError'),
-    ('cftrack_jax.interop.import_weights', 'WeightsError'),
-    ('cftrack_jax.interop.torch_file', 'TorchFileError'),
-    ('cftrack_jax.evaluation.demo', 'DemoError'),
-)
-
-
 def checkout_module(name: str):
   """Imports `name` of the repository's benchmarks/ or studies/ (not installed with the package:
   they run from a checkout, whose root is put on sys.path when it is not there yet)."""
@@ -372,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
       try:
         return _dispatch(args)
       except Exception as e:  # pylint: disable=broad-except
-        if args.debug or not isinstance(e, _project_errors()):
+        if args.debug or not isinstance(e, errors.CftrackError):
           raise
         _close_progress_bars()
         print(f'cftrack {args.command}: error: {e}', file=sys.stderr)
@@ -390,12 +373,6 @@ def _dispatch(args: argparse.Namespace) -> int:
   if args.command == 'eval' and args.ablation and code == 0:
     code = int(importlib.import_module('cftrack_jax.evaluation.ablation').run(args) or 0)
   return code
-
-
-def _project_errors() -> tuple[type[BaseException], ...]:
-  """The classes of _ERRORS among the imported modules."""
-  found = (getattr(sys.modules.get(module), name, None) for module, name in _ERRORS)
-  return tuple(cls for cls in found if cls is not None)
 
 
 def _close_progress_bars() -> None:

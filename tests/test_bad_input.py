@@ -25,6 +25,7 @@ import pytest
 
 from cftrack_jax import cli
 from cftrack_jax.core import config_util
+from cftrack_jax.core import errors
 from cftrack_jax.core import interrupts
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
@@ -328,6 +329,38 @@ def test_unknown_errors_are_not_swallowed(monkeypatch, tmp_path):
   monkeypatch.setattr(convert, 'convert', boom)
   with pytest.raises(ZeroDivisionError):
     cli.main(['convert', '--dataroot', str(tmp_path), '--out', str(tmp_path / 'out')])
+
+
+def test_every_project_error_is_one_cftrack_error(monkeypatch, tmp_path, capsys):
+  """One base class: every error class of the project (cftrack_jax/, benchmarks/, studies/)
+  derives from errors.CftrackError, which the command line prints as one line (status 2);
+  each keeps the builtin base its callers catch. The dataset readers' and the trainer's
+  DataError are one class."""
+  import ast  # pylint: disable=g-import-not-at-top
+  import importlib  # pylint: disable=g-import-not-at-top
+  from cftrack_jax.training import trainer  # pylint: disable=g-import-not-at-top
+  found = []
+  for path in sorted([*(ROOT / 'cftrack_jax').rglob('*.py'), *(ROOT / 'benchmarks').glob('*.py'),
+                      *(ROOT / 'studies').glob('*.py')]):
+    module = '.'.join(path.relative_to(ROOT).with_suffix('').parts).replace('.__init__', '')
+    found += [(module, node.name) for node in ast.parse(path.read_text()).body
+              if isinstance(node, ast.ClassDef) and node.name.endswith('Error')]
+  assert len(found) >= 15, found
+  for module, name in found:
+    cls = getattr(importlib.import_module(module), name)
+    assert issubclass(cls, errors.CftrackError), (module, name)
+    assert issubclass(cls, (ValueError, RuntimeError)) or cls is errors.CftrackError, name
+  assert [n for _, n in found].count('DataError') == 1
+  assert trainer.DataError is nuscenes_reader.DataError is errors.DataError
+  assert str(errors.DataError('scene.json', 'name', 'missing')) == 'scene.json: name: missing'
+  assert str(errors.DataError('batch at step 2: shape')) == 'batch at step 2: shape'
+
+  def refuse(*_, **__):
+    raise errors.CftrackError('not usable')
+  monkeypatch.setattr(convert, 'convert', refuse)
+  assert cli.main(['convert', '--dataroot', str(tmp_path), '--out', str(tmp_path / 'out')]) == 2
+  assert _one_error_line(capsys.readouterr().err, 'convert') == (
+      'cftrack convert: error: not usable')
 
 
 # ============================================================================= issue 22

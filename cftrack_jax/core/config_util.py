@@ -26,11 +26,13 @@ from typing import Any
 
 import ml_collections
 
+from cftrack_jax.core import errors
+
 _TRUE = ('true', '1', 'yes', 'on')
 _FALSE = ('false', '0', 'no', 'off')
 
 
-class ConfigError(ValueError):
+class ConfigError(errors.CftrackError, ValueError):
   """A config file, key or value that cannot be used (the message names which)."""
 
 

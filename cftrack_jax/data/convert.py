@@ -35,8 +35,8 @@ import numpy as np
 
 from cftrack_jax.core import config_util
 from cftrack_jax.core import types
+from cftrack_jax.core.errors import DataError
 from cftrack_jax.data import nuscenes_reader
-from cftrack_jax.data.nuscenes_reader import DataError
 
 CACHE_FORMAT = 2   # bump when the files' content changes: older caches are rebuilt
 META = 'meta.json'

@@ -38,6 +38,7 @@ from nuscenes.utils.geometry_utils import transform_matrix
 from nuscenes.utils.geometry_utils import view_points
 from pyquaternion import Quaternion
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 
@@ -65,12 +66,9 @@ PCD_FIELDS = {
     'invalid_state': ('I', 1), 'pdh0': ('I', 1), 'vx_rms': ('I', 1), 'vy_rms': ('I', 1)}
 
 
-class DataError(ValueError):
-  """A dataset file or record that cannot be used; the message names the file and the field."""
-
-  def __init__(self, path: str, field: str, problem: str):
-    super().__init__(f'{path}: {field}: {problem}')
-    self.path, self.field, self.problem = path, field, problem
+# A dataset file or record that cannot be used: DataError(path, field, problem), the message
+# naming the file and the field (core/errors.py; here for the readers' callers).
+DataError = errors.DataError
 
 
 # The tables NuScenes(version, dataroot) loads, in its order.

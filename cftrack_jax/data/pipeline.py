@@ -48,11 +48,11 @@ import numpy as np
 
 from cftrack_jax.core import geometry
 from cftrack_jax.core import types
+from cftrack_jax.core.errors import DataError
 from cftrack_jax.data import augment
 from cftrack_jax.data import convert
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import radar as radar_lib
-from cftrack_jax.data.nuscenes_reader import DataError
 
 
 # ----------------------------------------------------------------------------- sequences on disk

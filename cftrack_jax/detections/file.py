@@ -18,6 +18,7 @@ import sys
 import numpy as np
 from pyquaternion import Quaternion
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 from cftrack_jax.nuscenes import results_format
@@ -29,7 +30,7 @@ QUATERNION_TOL = results_format.QUATERNION_TOL
 READS = ('translation', 'size', 'rotation', 'detection_name', 'detection_score')
 
 
-class DetectionsFileError(ValueError):
+class DetectionsFileError(errors.CftrackError, ValueError):
   """A detections file that cannot be tracked (the message names the file and field)."""
 
 

@@ -37,6 +37,7 @@ import cftrack_jax
 from cftrack_jax import viz
 from cftrack_jax.configs import synthetic_small
 from cftrack_jax.core import config_util
+from cftrack_jax.core import errors
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import synth
 from cftrack_jax.evaluation import ablation
@@ -65,7 +66,7 @@ REFERENCE_DIR = pathlib.Path(cftrack_jax.__file__).parent / 'assets' / 'demo_ref
 REFERENCE_MAX_BYTES = 5 * 2 ** 20
 
 
-class DemoError(ValueError):
+class DemoError(errors.CftrackError, ValueError):
   """The demo's reference checkpoint is missing, altered or does not fit its provenance."""
 
 

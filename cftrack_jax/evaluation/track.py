@@ -46,6 +46,7 @@ import numpy as np
 
 from cftrack_jax.configs import synthetic_small
 from cftrack_jax.core import config_util
+from cftrack_jax.core import errors
 from cftrack_jax.core import types
 from cftrack_jax.data import cache
 from cftrack_jax.data import convert
@@ -65,7 +66,7 @@ from cftrack_jax.training import checkpoint as ckpt_lib
 MODES = ('camera', 'scene')
 
 
-class TrackError(ValueError):
+class TrackError(errors.CftrackError, ValueError):
   """Bad arguments or inputs for `cftrack track` (the message says which)."""
 
 

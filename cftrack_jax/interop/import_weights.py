@@ -60,6 +60,7 @@ from flax import traverse_util
 import jax
 import numpy as np
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import interrupts
 from cftrack_jax.interop import torch_file
 from cftrack_jax.model import heads as heads_lib
@@ -71,7 +72,7 @@ PC_CHANNELS = 3   # pc_hm channels the secondary heads see besides the image fea
 MIN_SHARE = 0.5
 
 
-class WeightsError(ValueError):
+class WeightsError(errors.CftrackError, ValueError):
   """A checkpoint that cannot be imported under this config (the message says which tensor)."""
 
 

@@ -49,6 +49,8 @@ import zipfile
 import ml_dtypes
 import numpy as np
 
+from cftrack_jax.core import errors
+
 MAGIC_NUMBER = 0x1950a86a20f9469cfc6c
 PROTOCOL_VERSION = 1001
 
@@ -73,7 +75,7 @@ TORCH_DTYPES = {
 }
 
 
-class TorchFileError(ValueError):
+class TorchFileError(errors.CftrackError, ValueError):
   """A file that is not a readable torch.save file (the message names the file and why)."""
 
 

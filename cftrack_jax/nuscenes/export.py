@@ -19,6 +19,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 
@@ -33,7 +34,7 @@ META = {'use_camera': True, 'use_lidar': False, 'use_radar': True, 'use_map': Fa
         'use_external': False}
 
 
-class ExportError(ValueError):
+class ExportError(errors.CftrackError, ValueError):
   """Inconsistent inputs to the exporter (names the field and the offending value)."""
 
 

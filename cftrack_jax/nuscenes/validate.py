@@ -19,6 +19,7 @@ from typing import Any
 
 from nuscenes.utils import splits as nusc_splits
 
+from cftrack_jax.core import errors
 from cftrack_jax.nuscenes import results_format
 from cftrack_jax.nuscenes.results_format import first
 from cftrack_jax.nuscenes.results_format import show
@@ -32,7 +33,7 @@ SPLIT_VERSIONS = {
 MAX_PROBLEMS = 20  # box problems listed per message (all are counted)
 
 
-class ResultsError(ValueError):
+class ResultsError(errors.CftrackError, ValueError):
   """Results that the nuScenes evaluation cannot (or must not) score, with what is wrong."""
 
 

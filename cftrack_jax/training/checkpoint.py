@@ -32,10 +32,11 @@ from jax.experimental import multihost_utils
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cftrack_jax.core import errors
 from cftrack_jax.training.state import TrainState
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(errors.CftrackError, RuntimeError):
   """A checkpoint that cannot be used (the message names the folder and the reason)."""
 
 

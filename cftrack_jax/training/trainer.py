@@ -94,6 +94,7 @@ import numpy as np
 import optax
 
 from cftrack_jax.core import config_util
+from cftrack_jax.core import errors
 from cftrack_jax.training import checkpoint as ckpt_lib
 from cftrack_jax.training import metrics as metrics_lib
 from cftrack_jax.training import sharding
@@ -105,12 +106,13 @@ from cftrack_jax.training.state import TrainState
 TOKENS_KEY = 'sample_tokens'
 
 
-class TrainError(RuntimeError):
+class TrainError(errors.CftrackError, RuntimeError):
   """The run cannot go on (the message names the step and the cause)."""
 
 
-class DataError(TrainError):
-  """A batch that does not fit the run (shape, dtype, structure) or a failing data iterator."""
+# A batch that does not fit the run (shape, dtype, structure) or a failing data iterator: the
+# project's one DataError (core/errors.py), as for a dataset file.
+DataError = errors.DataError
 
 
 class NonFiniteError(TrainError):
@@ -528,8 +530,9 @@ def main(argv: Sequence[str] | argparse.Namespace,
   """`cftrack train`: parse, start hosts, train. argv: the command line without the program and
   subcommand, or the flags cli already parsed (config_util.add_train_flags, plus .overrides).
 
-  Returns 0, 2 after printing a bad command line or config, 1 after printing why the run
-  stopped; debug: raise those errors instead (their traceback).
+  Returns 0, 2 after printing bad input (a command line, config or data: ConfigError,
+  DataError), 1 after printing why the run stopped (TrainError, CheckpointError); debug: raise
+  those errors instead (their traceback).
   """
   try:
     if isinstance(argv, argparse.Namespace):
@@ -538,9 +541,9 @@ def main(argv: Sequence[str] | argparse.Namespace,
       args = config_util.parse_train_argv(argv)
     sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     train(args.config, args.workdir, make_task(args.config))
-  except (config_util.ConfigError, TrainError, ckpt_lib.CheckpointError) as e:
+  except errors.CftrackError as e:
     if debug:
       raise
     print(f'cftrack train: error: {e}', file=sys.stderr)
-    return 2 if isinstance(e, config_util.ConfigError) else 1
+    return 1 if isinstance(e, (TrainError, ckpt_lib.CheckpointError)) else 2
   return 0

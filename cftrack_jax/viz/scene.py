@@ -18,6 +18,7 @@ from nuscenes.utils.data_classes import RadarPointCloud
 from nuscenes.utils.geometry_utils import transform_matrix
 from pyquaternion import Quaternion
 
+from cftrack_jax.core import errors
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.nuscenes import results_format
 
@@ -25,7 +26,7 @@ from cftrack_jax.nuscenes import results_format
 READS = ('translation', 'size', 'rotation', 'tracking_id')
 
 
-class VizError(ValueError):
+class VizError(errors.CftrackError, ValueError):
   """Bad input to the visualisation: unknown scene or camera, results that do not fit."""
 
 
