@@ -347,6 +347,21 @@ def test_deterministic_and_cli(tmp_path):
   assert res.returncode == 2 and 'CAM_SIDEWAYS' in res.stdout
 
 
+def test_cli_parses_every_command_without_jax(tmp_path):
+  """The command line's modules (cftrack_jax/cli/) import the work lazily: parsing `cftrack
+  synth`, a study's or a train command line (from another folder) imports no JAX."""
+  code = ('import sys\n'
+          'from cftrack_jax import cli\n'
+          "for argv in (['synth', '--out', 'x'], ['study', 'association', '--seeds', '0'],\n"
+          "             ['train', '--config', 'c.py', '--workdir', 'w', '--config.seed=1']):\n"
+          '  cli.parse_args(argv)\n'
+          "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib')))\n")
+  res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, cwd=tmp_path,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+  assert res.returncode == 0, res.stderr
+  assert res.stdout.strip() == '[]', res.stdout
+
+
 def test_other_cameras_render(tmp_path):
   world = synth_world.build_world(0, 3, 1)
   cams = [render.camera_from_record(c, synth.camera_calibration(c)) for c in synth.CAMERAS]

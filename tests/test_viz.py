@@ -19,7 +19,7 @@ from pyquaternion import Quaternion
 import pytest
 
 from cftrack_jax import viz
-from cftrack_jax.viz import cli as viz_cli
+from cftrack_jax.cli import viz as viz_cli
 
 SCENE = 'scene-0916'
 CAM_W, CAM_H = 1600, 900  # CAM_FRONT; the BEV is a square of the camera's height beside it

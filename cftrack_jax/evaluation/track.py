@@ -647,7 +647,7 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
 
 
 def run(args: argparse.Namespace) -> int:
-  """`cftrack track` (flags in cftrack_jax/cli.py)."""
+  """`cftrack track` (flags in cftrack_jax/cli/track.py)."""
   try:
     cfg = run_config(args.checkpoint, args.config, args.overrides, args.dataroot, args.version)
     timing = track(cfg, args.out, args.checkpoint, args.detections, args.noise, args.split,

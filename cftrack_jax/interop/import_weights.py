@@ -546,7 +546,7 @@ def _write_run_folder(tmp: pathlib.Path, out: pathlib.Path, src: pathlib.Path, c
 
 
 def run(args: argparse.Namespace) -> int:
-  """`cftrack import` (flags in cftrack_jax/cli.py)."""
+  """`cftrack import` (flags in cftrack_jax/cli/import_.py)."""
   from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top
   config = config_util.apply_overrides(config_util.load_config(args.config),
                                        getattr(args, 'overrides', ()))

@@ -17,8 +17,8 @@ The panels are placed side by side (cameras in rows of three, the BEV to their r
 as PNG frames and as an MP4 (OpenCV `mp4v`) or a GIF (Pillow) of the scene: `render_scene`.
 
 Modules: scene.py (results and nuScenes reading, poses), draw.py (panels, colours, text),
-video.py (pictures -> PNGs and a video), render.py (`iter_frames`, `render_scene`), cli.py
-(`cftrack viz`).
+video.py (pictures -> PNGs and a video), render.py (`iter_frames`, `render_scene`); the command,
+`cftrack viz`, is cftrack_jax/cli/viz.py.
 """
 
 from cftrack_jax.viz.draw import PALETTE

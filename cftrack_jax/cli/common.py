@@ -1,0 +1,22 @@
+"""Flag types and flag groups that several subcommands share."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def csv(text: str) -> tuple[str, ...]:
+  """A comma-separated list ('CAM_FRONT,CAM_BACK' -> ('CAM_FRONT', 'CAM_BACK'))."""
+  return tuple(t for t in text.split(',') if t)
+
+
+def add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None:
+  """--dataroot, --version and --split of a command that reads one split of a dataset."""
+  p.add_argument('--dataroot', required=True)
+  p.add_argument('--version', default='v1.0-mini')
+  p.add_argument('--split', default=split, help=f'devkit split (default {split})')
+
+
+def overrides_epilog(example: str) -> str:
+  """The help's line on the --config.key=value overrides of a command's --config."""
+  return f'Any --config.key=value overrides a config field (e.g. {example}).'

@@ -1,0 +1,21 @@
+"""`cftrack convert`: nuScenes samples into the compact cache (cftrack_jax/data/convert.py)."""
+
+from __future__ import annotations
+
+import argparse
+
+from cftrack_jax.cli import common
+
+WORK = 'cftrack_jax.data.convert'   # its run(args) does the work
+HELP = 'convert nuScenes samples into the compact cache'
+
+
+def add_flags(p: argparse.ArgumentParser) -> None:
+  p.add_argument('--dataroot', required=True)
+  p.add_argument('--version', default='v1.0-mini')
+  p.add_argument('--out', required=True, help='cache folder (one file per sample and camera)')
+  p.add_argument('--cameras', type=common.csv, default=('CAM_FRONT',))
+  p.add_argument('--config', default=None,
+                 help='config whose data fields (sweeps, max_pc, ...) the cache follows '
+                 '(default: the installed cftrack_jax/configs/synthetic_small.py)')
+
