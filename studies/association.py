@@ -23,7 +23,8 @@ gt_ablation weights (studies/configs/association.py).
 `cftrack study association` (issue 4, docs/association_study.md) chooses the default weights
 instead: a search over beta, delta, max_age and propagate on synthetic mini_train only (AMOTA,
 ties by IDS), then the variant table and a centre-noise sweep on held-out synthetic mini_val and
-the real fixture, every setting from studies/configs/association.py (the flags override them):
+the real fixture, every setting from studies/configs/association.py (or --config FILE), which
+`--config.key=value` overrides (e.g. `--config.grid.mode=full`, `--config.seeds=0,1,2`):
 
   cftrack study association --synth runs/synth --real ../shared/fixtures/nuscenes_real \\
       --out runs/study/study.json
@@ -46,6 +47,7 @@ import ml_collections
 import numpy as np
 
 from cftrack_jax.configs import synthetic_small
+from cftrack_jax.core import config_util
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import ablation
@@ -53,10 +55,11 @@ from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import scene as scene_tracking
+from studies import configs as study_configs
 from studies import learn_association
-from studies.configs import association as study_config
 
 REPORTED = ('amota', 'mota', 'ids', 'recall')   # the study's columns, means over seeds
+GRID_MODES = ('coordinate', 'full')   # grid.mode: beta, then delta; or the full product
 
 
 @dataclasses.dataclass
@@ -438,32 +441,40 @@ def markdown(report: Mapping) -> str:
 # ------------------------------------------------------------------------------------ commands
 def run(args) -> int:
   """`cftrack study association ...` / `cftrack study gt-ablation ...` (flags in
-  cftrack_jax/cli.py, defaults from studies/configs/association.py)."""
+  cftrack_jax/cli/study.py, settings: args.config with args.overrides, `study_config_of`)."""
   return _run_gt_ablation(args) if args.study == 'gt-ablation' else _run_study(args)
 
 
 def study_config_of(args) -> ml_collections.ConfigDict:
-  """studies/configs/association.py with the `cftrack study association` flags applied."""
-  scfg = study_config.get_config()
-  scfg.noise = gt_detections.Noise.parse_values(args.noise)
-  scfg.seeds, scfg.search_seeds = tuple(args.seeds), tuple(args.search_seeds)
-  scfg.grid.update(mode=args.grid, betas=tuple(args.betas), deltas=tuple(args.deltas),
-                   ages=tuple(args.ages))
-  scfg.center_px = tuple(args.center_px)
+  """The study config of a run: args.config (default studies/configs/association.py) with its
+  --config.key=value overrides (args.overrides). The searched weights and the centre-noise sweep
+  are floats whatever an override wrote (`--config.grid.betas=0,4` parses as ints); grid.mode
+  is one of GRID_MODES (a ConfigError before any data is read)."""
+  scfg = study_configs.load(args)
+  g = scfg.grid
+  if g.mode not in GRID_MODES:
+    raise config_util.ConfigError(f'config key grid.mode = {g.mode!r}: expected one of '
+                                  f'{", ".join(GRID_MODES)}')
+  g.betas, g.deltas = tuple(map(float, g.betas)), tuple(map(float, g.deltas))
+  scfg.center_px = tuple(map(float, scfg.center_px))
   return scfg
 
 
-def command_line(args) -> str:
-  """The `cftrack study association` command of this run, every setting spelled out."""
+def command_line(args, scfg: ml_collections.ConfigDict) -> str:
+  """The `cftrack study association` command of this run (args, its study config `scfg`), every
+  setting of the study spelled out as an override."""
   num = lambda x: f'{x:g}' if float(f'{x:g}') == x else repr(x)
   csv = lambda xs: ','.join(num(x) for x in xs)
-  flags = {'synth': args.synth, 'real': args.real, 'version': args.version,
-           'noise': args.noise, 'seeds': csv(args.seeds), 'search-seeds': csv(args.search_seeds),
-           'grid': args.grid, 'betas': csv(args.betas), 'deltas': csv(args.deltas),
-           'ages': csv(args.ages), 'center-px': csv(args.center_px), 'out': args.out,
-           'cache': args.cache}
-  return 'cftrack study association ' + ' '.join(f'--{k} {shlex.quote(str(v))}'
-                                                 for k, v in flags.items())
+  flags = {'synth': args.synth, 'real': args.real, 'version': args.version, 'out': args.out,
+           'cache': args.cache, 'config': os.path.relpath(args.config)}
+  settings = {**{f'noise.{k}': num(v) for k, v in scfg.noise.items()},
+              'seeds': csv(scfg.seeds), 'search_seeds': csv(scfg.search_seeds),
+              'grid.mode': scfg.grid.mode, 'grid.betas': csv(scfg.grid.betas),
+              'grid.deltas': csv(scfg.grid.deltas), 'grid.ages': csv(scfg.grid.ages),
+              'center_px': csv(scfg.center_px)}
+  return 'cftrack study association ' + ' '.join(
+      [f'--{k} {shlex.quote(str(v))}' for k, v in flags.items()]
+      + [shlex.quote(f'--config.{k}={v}') for k, v in settings.items()])
 
 
 def _run_study(args) -> int:
@@ -478,7 +489,7 @@ def _run_study(args) -> int:
     heldout.append(prepare('real scene-0916 (CAM_FRONT)',
                            nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val'))
   report = study(train, heldout, scfg, cache, log=log)
-  report['command'] = command_line(args)
+  report['command'] = command_line(args, scfg)
   write_report(args.out, report, markdown(report))
   log(f'study took {report["seconds"]:.0f} s')
   return 0
@@ -498,10 +509,11 @@ def write_report(path: str, report: dict, text: str) -> None:
 
 def _run_gt_ablation(args) -> int:
   """The variants on perturbed ground truth of each --root: JSON printed (and to --json)."""
-  scfg = study_config.get_config()
-  noise = gt_detections.Noise.parse_values(args.noise)
-  base = dict(scfg.track.to_dict(), **scfg.gt_ablation.track.to_dict())
-  reports = {root: gt_ablation(nuscenes_reader.load_nuscenes(args.version, root), args.split,
+  scfg = study_config_of(args)
+  a = scfg.gt_ablation
+  noise = a.noise.to_dict()
+  base = dict(scfg.track.to_dict(), **a.track.to_dict())
+  reports = {root: gt_ablation(nuscenes_reader.load_nuscenes(args.version, root), a.split,
                                noise, base)
              for root in args.root}
   text = json.dumps(reports, indent=1)

@@ -1,7 +1,8 @@
 """How many track slots, and how long a coast, scene mode needs: num_slots x max_age.
 
-`cftrack study capacity --root R [--root R2 ...] [--slots 128,256,512] [--ages 2,4,6,10,20,50]
-[--noise k=v,...] [--seeds 0] [--out runs/study/capacity.json]` tracks the ground truth of each
+`cftrack study capacity --root R [--root R2 ...] [--out runs/study/capacity.json]
+[--config.slots=128,256,512] [--config.ages=2,4,6,10,20,50] [--config.noise.center_px=8 ...]
+[--config.seeds=0]` (settings: studies/configs/capacity.py) tracks the ground truth of each
 six-camera dataroot's split in scene mode (cftrack_jax/configs/paper_nuscenes.py's tracker, each row setting
 num_slots and max_age), noise-free and perturbed by the association study's noise
 (studies/configs/association.py), and scores every run with the devkit's TrackingEval on the
@@ -36,9 +37,8 @@ from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import defaults as tracker_defaults
 from cftrack_jax.tracking import scene as scene_tracking
 from studies import association
+from studies import configs as study_configs
 
-SLOTS = (128, 256, 512)
-AGES = (2, 4, 6, 10, 20, 50)
 SPLIT = 'mini_val'
 
 
@@ -152,9 +152,9 @@ def markdown(report: Mapping) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-  ints = lambda text: [int(v) for v in text.split(',') if v]
-  report = study(args.root, args.version, ints(args.slots), ints(args.ages),
-                 gt_detections.Noise.parse_values(args.noise), ints(args.seeds), args.out)
+  c = study_configs.load(args)
+  report = study(args.root, args.version, list(c.slots), list(c.ages), c.noise.to_dict(),
+                 list(c.seeds), args.out)
   text = markdown(report)
   pathlib.Path(args.out).with_suffix('.md').write_text(text)
   print(text)

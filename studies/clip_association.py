@@ -21,6 +21,9 @@ differences are paired over seeds.
 
     cftrack study clip-association --synth runs/i15/synth \\
         --real ../shared/fixtures/nuscenes_real_6cam --out runs/i15/clip.json
+
+Its settings are studies/configs/association.py's clip_association (and noise), which
+`--config.key=value` overrides (e.g. `--config.clip_association.modes=scene`).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import soft as soft_tracking
 from studies import association
-from studies.configs import association as study_config
+from studies import configs as study_configs
 
 CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
             'CAM_FRONT_LEFT')
@@ -268,13 +271,9 @@ def markdown(report: dict) -> str:
 
 
 def run(args) -> int:
-  """`cftrack study clip-association` (flags in cftrack_jax/cli.py): writes args.out (JSON)
-  and the same name .md, prints the tables."""
-  scfg = study_config.get_config()
-  c = scfg.clip_association
-  c.update(clip_frames=args.clip_frames, steps=args.steps, straight_through=args.straight_through,
-           state_weight=args.state_weight, train_seeds=tuple(args.train_seeds),
-           seeds=tuple(args.seeds))
+  """`cftrack study clip-association` (flags in cftrack_jax/cli/study.py, settings: its --config
+  with the overrides): writes args.out (JSON) and the same name .md, prints the tables."""
+  scfg = study_configs.load(args)
   log = lambda s: print(s, file=sys.stderr, flush=True)
   synth = nuscenes_reader.load_nuscenes(args.version, args.synth)
   train = association.prepare('synthetic mini_train', synth, 'mini_train', CAMERAS6)
@@ -283,7 +282,7 @@ def run(args) -> int:
     heldout.append(association.prepare(
         'real scene-0916', nuscenes_reader.load_nuscenes(args.version, args.real), 'mini_val',
         CAMERAS6))
-  report = study(train, heldout, tuple(args.modes), scfg, log)
+  report = study(train, heldout, tuple(scfg.clip_association.modes), scfg, log)
   association.write_report(args.out, report, markdown(report))
   log(f'study took {report["seconds"]:.0f} s')
   return 0

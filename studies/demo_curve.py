@@ -1,9 +1,10 @@
 """How far does the demo's training get, and how fast? mAP and AMOTA against training minutes.
 
-`cftrack study demo-curve --name NAME --steps S --every E [--override key=value ...]` trains the
-demo's set-up (cftrack_jax/configs/synthetic_small.py on the demo's synthetic world, or the same with the
-overrides: another resolution, width, radar off, ...) for S steps, keeping a checkpoint every E
-steps, then tracks and scores mini_val with the devkit at each of them:
+`cftrack study demo-curve --name NAME --steps S --every E [--config.key=value ...]` trains the
+demo's set-up (cftrack_jax/configs/synthetic_small.py on the demo's synthetic world, or the same
+with the overrides: another resolution, width, radar off, ...; or another --config FILE) for S
+steps, keeping a checkpoint every E steps, then tracks and scores mini_val with the devkit at
+each of them:
 
     step, train_minutes (the measured time of the training steps up to it), mAP, NDS, mATE,
     AMOTA, recall, IDS
@@ -78,17 +79,21 @@ def _score(cfg, run: pathlib.Path, step: int, data: pathlib.Path, nusc) -> dict:
 
 
 def curve(workdir, name: str, steps: int, every: int, overrides=(),
-          dataroot: str | None = None, preset: str = 'default') -> list[dict]:
+          dataroot: str | None = None, preset: str = 'default',
+          config: str | None = None) -> list[dict]:
   """Trains (or resumes) WORKDIR/NAME and scores each checkpoint; returns the rows.
 
+  overrides: 'key=value' of the config, applied after the curve's own settings.
   dataroot: a synthetic world to use instead of WORKDIR/world (the tests' small one).
   preset: without dataroot, the world preset ('default': WORKDIR/world and WORKDIR/cache;
     'demo': WORKDIR/world_demo and WORKDIR/cache_demo).
+  config: the experiment config (a .py file or an installed config's name) instead of the
+    demo's, cftrack_jax/configs/synthetic_small.py; curve.json then records it.
   """
   workdir = pathlib.Path(workdir)
   data = pathlib.Path(dataroot) if dataroot else _world(workdir, preset)
   run = workdir / name
-  cfg = synthetic_small.get_config()
+  cfg = synthetic_small.get_config() if config is None else config_util.load_config(config)
   cfg.dataroot, cfg.version = str(data), VERSION
   from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
   cfg.cache_dir = str(workdir / f'cache{demo.preset_suffix(preset)}')
@@ -101,7 +106,7 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
   minutes = metrics_lib.train_minutes(run / 'train' / 'metrics.jsonl', cfg.batch_size)
   nusc = nuscenes_reader.load_nuscenes(VERSION, data)
   head = dict(name=name, steps=steps, every=every, overrides=list(overrides), preset=preset,
-              dataroot=str(data))
+              dataroot=str(data), **({} if config is None else {'config': str(config)}))
   path = run / 'curve.json'
   done = {}   # the rows an earlier call scored with the same set-up: kept, not scored again
   if path.exists():
@@ -130,12 +135,22 @@ def export(workdir, name: str, commit: str, command: str) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-  curve(args.workdir, args.name, args.steps, args.every, tuple(args.override),
-        dataroot=args.dataroot, preset=args.preset)
+  """`cftrack study demo-curve`: the curve of args.config (the demo's config by default) with
+  its --config.key=value overrides; --export-reference then exports it (the demo's config
+  only: the demo rebuilds the reference's config as the demo's with the overrides)."""
+  overrides = tuple(o[len('--config.'):] for o in getattr(args, 'overrides', ()))
+  demo_config = pathlib.Path(synthetic_small.__file__).resolve()
+  config = None if config_util.config_path(args.config).resolve() == demo_config else args.config
+  if args.export_reference and config is not None:
+    raise config_util.ConfigError(
+        f"--export-reference: the demo's reference is trained from its config, {demo_config.name} "
+        f'(and the overrides), not --config {args.config}')
+  curve(args.workdir, args.name, args.steps, args.every, overrides, dataroot=args.dataroot,
+        preset=args.preset, config=config)
   if args.export_reference:
     command = (f'cftrack study demo-curve --workdir {args.workdir} --name {args.name} '
                f'--steps {args.steps} --every {args.every} --preset {args.preset}' + ''.join(
-                   f' --override {o}' for o in args.override))
+                   f' --config.{o}' for o in overrides))
     prov = export(args.workdir, args.name, args.export_reference, command)
     print(f"[demo-curve] wrote the demo's reference checkpoint ({prov['bytes']} bytes, "
           f"sha256 {prov['sha256']}) into cftrack_jax/assets/demo_reference")

@@ -16,9 +16,10 @@ and the starting point for learning them end to end.
 `learn_weights` fits them on pairs of frames (the previous frame's objects as tracks, this
 frame's as detections, some objects born or gone) drawn with known noise; `analytic_weights` is
 the formula above (`inverse_variance_weights`, which the association study's noise-matched
-weights share). Run it (defaults: studies/configs/association.py, learn_association):
+weights share). Run it (settings: studies/configs/association.py, learn_association):
 
-    cftrack study learn-association [--center-px 4] [--disp-px 2] [--depth-m 1.5] [--vel-mps 0.5]
+    cftrack study learn-association [--config.learn_association.noise.center_px=4]
+        [--config.learn_association.noise.disp_px=2] [--config.learn_association.pairs=256] ...
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from cftrack_jax.core import types
 from cftrack_jax.tracking import association
 from cftrack_jax.tracking import association_loss
 from cftrack_jax.tracking import camera
+from studies import configs as study_configs
 from studies.configs import association as study_config
 
 
@@ -186,10 +188,11 @@ def learn_weights(noise: PairNoise, pairs: int, seed: int,
 
 
 def run(args) -> int:
-  """`cftrack study learn-association` (flags in cftrack_jax/cli.py): prints the learned and
-  the analytic weights as JSON."""
-  noise = PairNoise(args.center_px, args.disp_px, args.depth_m, args.vel_mps)
-  got = learn_weights(noise, args.pairs, args.seed)
+  """`cftrack study learn-association` (its --config's learn_association, with the overrides):
+  prints the learned and the analytic weights as JSON."""
+  la = study_configs.load(args).learn_association
+  noise = PairNoise(**la.noise.to_dict())
+  got = learn_weights(noise, la.pairs, la.seed)
   want = analytic_weights(noise)
   out = {'noise': dataclasses.asdict(noise), 'learned': got, 'analytic': want,
          'ratio': {k: got[k] / want[k] for k in want}}

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from cftrack_jax import cli
+from cftrack_jax.core import config_util
 from cftrack_jax.data import synth
 from cftrack_jax.evaluation import demo
 from cftrack_jax.evaluation import track as track_lib
@@ -132,6 +133,21 @@ def test_demo_world_flag():
   assert demo.preset_suffix('default') == '' and demo.preset_suffix('demo') == '_demo'
 
 
+def test_demo_curve_takes_config_overrides_and_exports_the_demos_config_only(tmp_path):
+  """`cftrack study demo-curve` varies the demo's config by --config.key=value (recorded as
+  key=value, as the reference's provenance holds them); a run of another --config is refused
+  --export-reference (the demo rebuilds the reference as its own config with the overrides)
+  before anything trains."""
+  args = cli.parse_args(['study', 'demo-curve', '--name', 'x', '--workdir', str(tmp_path),
+                         '--config.data.input_w=320'])
+  assert args.config == 'synthetic_small' and args.overrides == ['--config.data.input_w=320']
+  args = cli.parse_args(['study', 'demo-curve', '--name', 'x', '--workdir', str(tmp_path),
+                         '--config', 'paper_nuscenes', '--export-reference', 'abc'])
+  with pytest.raises(config_util.ConfigError, match='--export-reference: .*synthetic_small.py'):
+    demo_curve.run(args)
+  assert not any(tmp_path.iterdir())
+
+
 # ----------------------------------------------------------------------------- the reference
 def test_the_reference_checkpoint_matches_its_provenance_and_detects(tmp_path):
   """The committed reference (cftrack_jax/assets/demo_reference) loads, matches the sha256 its
@@ -140,7 +156,6 @@ def test_the_reference_checkpoint_matches_its_provenance_and_detects(tmp_path):
   import shutil  # pylint: disable=g-import-not-at-top
 
   from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top
   from cftrack_jax.data import pipeline  # pylint: disable=g-import-not-at-top
   from cftrack_jax.model import inference  # pylint: disable=g-import-not-at-top
   variables, prov = demo.reference()

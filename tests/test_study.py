@@ -19,8 +19,10 @@ from nuscenes.utils.geometry_utils import BoxVisibility
 import pytest
 
 from cftrack_jax import cli
+from cftrack_jax.core import config_util
 from cftrack_jax.evaluation import ablation
 from studies import association as ab
+from studies import configs as study_configs
 from studies.configs import association as study_config
 
 
@@ -141,28 +143,50 @@ def test_empty_split_names_the_dataset(synth_nusc):
     ab.prepare('none', synth_nusc, 'test')   # no mini scene is in nuScenes test
 
 
-def test_cli_study_flags_parse():
-  parse = cli.build_parser().parse_args
-  args = parse(['study', 'association', '--synth', 'runs/x', '--real', '', '--seeds', '0,1',
-                '--search-seeds', '2', '--betas', '0,4', '--deltas', '0', '--ages', '1',
-                '--grid', 'full', '--out', 'o.json'])
+def test_cli_study_config_and_overrides():
+  """Every study reads its --config (a study config by default) with --config.key=value
+  overrides; its flags name only the data and the files it writes."""
+  parse = cli.parse_args
+  args = parse(['study', 'association', '--synth', 'runs/x', '--real', '', '--out', 'o.json',
+                '--config.seeds=0,1', '--config.search_seeds=2', '--config.grid.betas=0,4',
+                '--config.grid.deltas=0', '--config.grid.ages=1', '--config.grid.mode=full',
+                '--config.noise.center_px=4'])
   assert args.study == 'association' and args.study_module == 'studies.association'
-  assert args.synth == 'runs/x' and args.real == '' and args.grid == 'full'
-  assert args.betas == (0.0, 4.0) and args.seeds == (0, 1) and args.out == 'o.json'
+  assert args.synth == 'runs/x' and args.real == '' and args.out == 'o.json'
   scfg = ab.study_config_of(args)
-  assert scfg.grid.betas == (0.0, 4.0) and scfg.search_seeds == (2,) and scfg.grid.mode == 'full'
-  assert ab.command_line(args).startswith('cftrack study association --synth runs/x --real '
-                                          "'' --version v1.0-mini")
-  # The defaults are the study config's.
+  assert scfg.grid.betas == (0.0, 4.0) and all(isinstance(b, float) for b in scfg.grid.betas)
+  assert scfg.seeds == (0, 1) and scfg.search_seeds == (2,) and scfg.grid.mode == 'full'
+  assert scfg.noise.center_px == 4.0 and scfg.noise.depth_m == 1.5   # the others kept
+  line = ab.command_line(args, scfg)
+  assert line.startswith("cftrack study association --synth runs/x --real '' --version "
+                         'v1.0-mini --out o.json')
+  assert '--config.grid.betas=0,4 ' in line and '--config.noise.center_px=4 ' in line
+  # The defaults are the study config's, from any folder.
   default = ab.study_config_of(parse(['study', 'association']))
-  want = study_config.get_config()
-  assert default.to_dict() == want.to_dict()
-  learn = parse(['study', 'learn-association', '--center-px', '2'])
-  assert (learn.center_px, learn.disp_px, learn.pairs) == (2.0, 2.0, 256)
+  assert default.to_dict() == study_config.get_config().to_dict()
+  learn = parse(['study', 'learn-association', '--config.learn_association.noise.center_px=2'])
+  la = study_configs.load(learn).learn_association
+  assert (la.noise.center_px, la.noise.disp_px, la.pairs) == (2.0, 2.0, 256)
   gt = parse(['study', 'gt-ablation', '--root', 'a', '--root', 'b'])
-  assert gt.root == ['a', 'b'] and gt.split == 'mini_val'
+  assert gt.root == ['a', 'b'] and ab.study_config_of(gt).gt_ablation.split == 'mini_val'
+  capacity = study_configs.load(parse(['study', 'capacity', '--root', 'a', '--config.slots=64']))
+  assert capacity.slots == (64,) and capacity.ages == (2, 4, 6, 10, 20, 50)
+  assert capacity.noise.to_dict() == study_config.get_config().noise.to_dict()
+  clip = study_configs.load(parse(['study', 'clip-association',
+                                   '--config.clip_association.modes=scene']))
+  assert clip.clip_association.modes == ('scene',)
+  depth = parse(['study', 'radar-depth', '--checkpoint', 'W'])
+  assert study_configs.load(depth).split == 'mini_val'
+  assert parse(['study', 'demo-curve', '--name', 'x']).config == 'synthetic_small'
+  # Bad settings are ConfigErrors naming the key, before any data is read.
+  with pytest.raises(config_util.ConfigError, match='grid.mode'):
+    ab.study_config_of(parse(['study', 'association', '--config.grid.mode=random']))
+  with pytest.raises(config_util.ConfigError, match="unknown key 'nope'"):
+    ab.study_config_of(parse(['study', 'association', '--config.nope=1']))
   with pytest.raises(SystemExit):
-    parse(['study', 'association', '--grid', 'random'])
+    parse(['study', 'association', '--seeds', '0,1'])   # the old per-setting flags are gone
+  with pytest.raises(SystemExit):
+    parse(['study', 'demo-curve', '--name', 'x', '--override', 'data.input_w=320'])
   with pytest.raises(SystemExit):
     parse(['study', 'gt-ablation'])   # --root is required
   with pytest.raises(SystemExit):

@@ -352,7 +352,7 @@ def test_cli_parses_every_command_without_jax(tmp_path):
   synth`, a study's or a train command line (from another folder) imports no JAX."""
   code = ('import sys\n'
           'from cftrack_jax import cli\n'
-          "for argv in (['synth', '--out', 'x'], ['study', 'association', '--seeds', '0'],\n"
+          "for argv in (['synth', '--out', 'x'], ['study', 'association', '--config.seeds=0'],\n"
           "             ['train', '--config', 'c.py', '--workdir', 'w', '--config.seed=1']):\n"
           '  cli.parse_args(argv)\n'
           "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib')))\n")

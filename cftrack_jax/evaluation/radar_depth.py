@@ -1,6 +1,6 @@
 """Does the radar fix the depth? The primary depth head against the radar secondary head.
 
-`cftrack study radar-depth --checkpoint W [--split mini_val]` runs a trained network on every
+`cftrack study radar-depth --checkpoint W [--config.split=mini_val]` runs a trained network on every
 frame of a split (no augmentation, the previous frame and its ground-truth heatmap as inputs,
 the inference-time fusion from the primary heads' own peaks) and reads both depth heads at each
 ground-truth object's centre:
@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cftrack_jax.core import config_util
 from cftrack_jax.data import cache
 from cftrack_jax.data import pipeline
 from cftrack_jax.data import targets as targets_lib
@@ -133,7 +134,11 @@ def radar_depth(workdir, split: str, dataroot: str | None = None,
 
 
 def run(args: argparse.Namespace) -> int:
-  rows = radar_depth(args.checkpoint, args.split, args.dataroot, args.version)
+  """`cftrack study radar-depth`: the table of args.checkpoint on its --config's split
+  (studies/configs/radar_depth.py, with the overrides)."""
+  cfg = config_util.apply_overrides(config_util.load_config(args.config),
+                                    getattr(args, 'overrides', ()))
+  rows = radar_depth(args.checkpoint, cfg.split, args.dataroot, args.version)
   print(format_table(rows))
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(rows, indent=1) + '\n')

@@ -5,8 +5,10 @@ synthetic mini_train: `noise`, `seeds`, `search_seeds`, `grid`, `center_px`, `am
 the tracker `track`. `cftrack study gt-ablation` runs the five association variants
 (cftrack_jax/evaluation/ablation.py VARIANTS) on perturbed ground truth: `track` with
 `gt_ablation.track`, noise `gt_ablation.noise`. `cftrack study learn-association` fits the
-weights through the soft association: `learn_association`. The command lines' defaults are
-these values (cftrack_jax/cli.py).
+weights through the soft association: `learn_association`. `cftrack study clip-association`
+fits them through the soft tracker: `clip_association`. Each of these commands reads this file
+(or its --config) and takes `--config.key=value` overrides of it (e.g. `--config.seeds=0,1`,
+`--config.noise.center_px=4`); its flags name only the dataroots and the files it writes.
 
 Weights: alpha px^-2 (full-resolution 1600x900 pixels), beta m^-2, delta (m/s)^-2.
 """
@@ -18,10 +20,6 @@ from cftrack_jax.tracking import defaults as tracker_defaults
 
 def get_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
-  c.version = 'v1.0-mini'
-  c.synth = 'runs/synth'                             # synthetic dataroot (mini_train, mini_val)
-  c.real = '../shared/fixtures/nuscenes_real'        # real held-out dataroot ('' to skip)
-  c.out = 'runs/study/study.json'
   # A trained CenterTrack-style detector's errors on nuScenes, roughly: centre ~8 px at
   # 1600x900, depth ~1.5 m, velocity ~0.5 m/s, ~10% missed, ~1 false box per frame
   # (gt_detections.Noise; the seed is each run's).
@@ -65,6 +63,7 @@ def get_config() -> ml_collections.ConfigDict:
   # parameters fitted through the soft tracker on clips of synthetic mini_train against frame
   # pairs, scored in camera and scene mode with the paper config's tracker (`track`).
   c.clip_association = ca = ml_collections.ConfigDict()
+  ca.modes = ('camera', 'scene')   # the tracker modes fitted and scored
   ca.clip_frames = 8             # frames per clip of the clip-trained fit (pairs: 2)
   ca.steps = 200                 # Adam steps of each fit (full batch)
   ca.lr = 0.05
