@@ -60,6 +60,7 @@ from flax import traverse_util
 import jax
 import numpy as np
 
+from cftrack_jax.core import errors
 from cftrack_jax.core import interrupts
 from cftrack_jax.interop import torch_file
 from cftrack_jax.model import heads as heads_lib
@@ -71,7 +72,7 @@ PC_CHANNELS = 3   # pc_hm channels the secondary heads see besides the image fea
 MIN_SHARE = 0.5
 
 
-class WeightsError(ValueError):
+class WeightsError(errors.CftrackError, ValueError):
   """A checkpoint that cannot be imported under this config (the message says which tensor)."""
 
 
@@ -545,7 +546,7 @@ def _write_run_folder(tmp: pathlib.Path, out: pathlib.Path, src: pathlib.Path, c
 
 
 def run(args: argparse.Namespace) -> int:
-  """`cftrack import` (flags in cftrack_jax/cli.py)."""
+  """`cftrack import` (flags in cftrack_jax/cli/import_.py)."""
   from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top
   config = config_util.apply_overrides(config_util.load_config(args.config),
                                        getattr(args, 'overrides', ()))
