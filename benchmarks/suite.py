@@ -34,8 +34,8 @@ from typing import Any
 
 from cftrack_jax.core import errors
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-_CONFIGS = ROOT / 'configs'
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+_CONFIGS = ROOT / 'cftrack_jax' / 'configs'
 # name -> (module, function, keyword arguments of the full run, of the --quick run). Arguments a
 # module's function does not take are dropped (`_call`), so a module may grow or lose options
 # without breaking the command.

@@ -300,10 +300,10 @@ def test_default_config_resolves_from_any_folder(real_root, tmp_path, capsys, mo
   assert cli.build_parser().parse_args(['convert', '--dataroot', 'D', '--out', 'O']).config is None
   assert cli.main(['convert', '--dataroot', str(real_root), '--out', 'cache']) == 0
   assert json.loads(capsys.readouterr().out)['samples_written'] == 41
-  # convert.DEFAULT_CONFIG is a module of the installed package, not a path: it imports in a
-  # fresh interpreter started elsewhere, with neither its folder nor PYTHONPATH on sys.path.
+  # convert.DEFAULT_CONFIG names an installed config, not a path: it loads in a fresh
+  # interpreter started elsewhere, with neither the checkout nor PYTHONPATH on sys.path.
   code = ('import sys; sys.path = [p for p in sys.path if p not in ("", ".")]; '
-          f'import {convert.DEFAULT_CONFIG} as c; print(c.get_config().data.max_pc)')
+          'from cftrack_jax.data import convert; print(convert.load_config(None).data.max_pc)')
   out = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, capture_output=True,
                        text=True, check=True, env={**os.environ, 'PYTHONPATH': ''}).stdout
   assert out.strip() == str(convert.load_config(None).data.max_pc)

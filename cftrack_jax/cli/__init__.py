@@ -28,6 +28,12 @@ COMMANDS = {'synth': 'synth', 'convert': 'convert', 'train': 'train', 'track': '
 CHECKOUT = pathlib.Path(__file__).resolve().parents[2]
 
 
+def in_checkout(top: str) -> bool:
+  """Whether the repository's top-level folder `top` (benchmarks, studies) is here: a checkout
+  has it, an installed package does not."""
+  return top in sys.modules or (CHECKOUT / top / '__init__.py').is_file()
+
+
 def checkout_module(name: str):
   """Imports `name` of the repository's benchmarks/ or studies/ (not installed with the package:
   they run from a checkout, whose root is put on sys.path when it is not there yet)."""

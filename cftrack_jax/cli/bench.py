@@ -11,8 +11,11 @@ HELP = 'benchmarks against the reference procedures'
 
 
 def add_flags(p: argparse.ArgumentParser) -> None:
-  suite = cli.checkout_module(WORK)   # the registry: no JAX
-  p.add_argument('what', choices=tuple(suite.BENCHMARKS))
+  # The registry (no JAX) names the choices; an installed package without benchmarks/ still
+  # parses every other command, and `cftrack bench` then says that it needs a checkout.
+  names = (tuple(cli.checkout_module(WORK).BENCHMARKS) if cli.in_checkout('benchmarks')
+           else None)
+  p.add_argument('what', choices=names)
   p.add_argument('--json', help='write the flat figures to this file')
   p.add_argument('--quick', action='store_true', help='fewer repetitions (smoke test)')
 

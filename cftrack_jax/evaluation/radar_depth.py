@@ -126,9 +126,9 @@ def radar_depth(workdir, split: str, dataroot: str | None = None,
                 version: str | None = None) -> list[dict]:
   """The table of a training run's latest checkpoint on `split` (default: its own dataset)."""
   from cftrack_jax.evaluation import track as track_lib  # pylint: disable=g-import-not-at-top
-  raw = json.loads((pathlib.Path(workdir) / 'config.json').read_text())
-  cfg = track_lib.run_config(str(workdir), None, (), dataroot or raw['dataroot'],
-                             version or raw['version'])
+  raw = config_util.read_run_config(pathlib.Path(workdir) / 'config.json')   # ConfigError
+  cfg = track_lib.run_config(str(workdir), None, (), dataroot or raw.dataroot,
+                             version or raw.version)
   _, variables = track_lib.use_learned_weights(cfg, track_lib.load_variables(str(workdir)))
   return table(depth_errors(cfg, variables, split))
 
