@@ -57,7 +57,7 @@ _ERRORS = (
     ('cftrack_jax.core.config_util', 'ConfigError'),
     ('cftrack_jax.training.checkpoint', 'CheckpointError'),
     ('cftrack_jax.training.trainer', 'TrainError'),
-    ('cftrack_jax.evaluation.track', 'TrackError'),
+    ('cftrack_jax.tracking.tracker', 'TrackError'),
     ('cftrack_jax.nuscenes.validate', 'ResultsError'),
     ('benchmarks.suite', 'BenchError'),
     ('cftrack_jax.interop.import_weights', 'WeightsError'),

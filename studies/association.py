@@ -1,14 +1,14 @@
 """Association on perturbed ground truth: which cost terms buy AMOTA / fewer id switches.
 
-The ground truth goes through the path of `cftrack track --detections gt` (cftrack_jax/evaluation/track.py):
-`load_split` reads each (scene, camera) sequence of the split from the dataroot,
-`annotated_boxes` reads its boxes afresh without CenterFusion's occlusion filter (a choice of
-training targets) and with room for every box, and `scene_batch` feeds the boxes the devkit
-evaluates (gt_detections.evaluated: none without a lidar or radar point), with each object's
-last sighting looked up max_age + 1 frames back (a track that coasted max_age frames is met where
-it was last seen). Then gt_detections (noise) -> camera_tracking.track_scenes (one jitted scan per
-sequence, vmapped) -> the command's results dict (track_lib.results_dicts) -> the devkit
-(`evaluate.evaluate_tracking`, on the results in memory).
+The ground truth goes through the path of `cftrack track --detections gt`
+(cftrack_jax/tracking/split.py): `load_split` reads each (scene, camera) sequence of the split
+from the dataroot, `annotated_boxes` reads its boxes afresh without CenterFusion's occlusion
+filter (a choice of training targets) and with room for every box, and `scene_batch` feeds the
+boxes the devkit evaluates (gt_detections.split_extras; gt_detections.evaluated: none without a
+lidar or radar point), with each object's last sighting looked up max_age + 1 frames back (a
+track that coasted max_age frames is met where it was last seen). Then gt_detections (noise) ->
+tracker.track_scenes (one jitted scan per sequence, vmapped) -> the command's results dict
+(split.results_dicts) -> the devkit (`evaluate.evaluate_tracking`, on the results in memory).
 
 Evaluation is restricted to what the cameras were given: the devkit's ground truth is cut to
 the (sample, instance) pairs fed to the tracker before the devkit builds (and interpolates) its
@@ -50,9 +50,9 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import ablation
 from cftrack_jax.evaluation import evaluate
-from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.tracking import camera as camera_tracking
-from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import split as split_lib
+from cftrack_jax.tracking import tracker
 from studies import learn_association
 from studies.configs import association as study_config
 
@@ -63,9 +63,9 @@ REPORTED = ('amota', 'mota', 'ids', 'recall')   # the study's columns, means ove
 class EvalSet:
   """One split of one dataset, loaded once.
 
-  cfg: the experiment config the sequences were read with (cftrack_jax/evaluation/track.py's inputs);
+  cfg: the experiment config the sequences were read with (split.load_split's inputs);
   sequences: pipeline.SequenceData with the `annotated_boxes`; groups: them per scene
-  (track_lib.group_scenes); restrict: the (sample, instance) pairs fed to the tracker; gt: the
+  (split.group_scenes); restrict: the (sample, instance) pairs fed to the tracker; gt: the
   devkit's ground-truth tracks restricted to them, built once so that each tracker run costs
   only its own predictions' conversion and accumulation.
   """
@@ -107,7 +107,7 @@ def fed_pairs(sequences, instance_of) -> set[tuple[str, str]]:
 def prepare(name: str, nusc, eval_set: str, cameras: Sequence[str] | None = None,
             cfg=None) -> EvalSet:
   """Loads the sequences of `eval_set` present in nusc as `cftrack track --detections gt` does
-  (track_lib.load_split from the dataroot, then track_lib.annotated_boxes) and the restricted
+  (split.load_split from the dataroot, then split.annotated_boxes) and the restricted
   devkit ground truth. cameras: default every camera channel of nusc; cfg: default
   `data_config(nusc, cameras)`."""
   from nuscenes.utils.splits import create_splits_scenes  # pylint: disable=g-import-not-at-top
@@ -118,51 +118,55 @@ def prepare(name: str, nusc, eval_set: str, cameras: Sequence[str] | None = None
     raise ValueError(f'{nusc.dataroot}: scene.name: no scene of split {eval_set!r} in the dataset')
   cfg = data_config(nusc, cameras) if cfg is None else cfg
   with contextlib.redirect_stdout(io.StringIO()):
-    seqs = track_lib.load_split(cfg, eval_set, source=cfg.dataroot)
-  seqs = track_lib.annotated_boxes(cfg, seqs, nusc)
+    seqs = split_lib.load_split(cfg, eval_set, source=cfg.dataroot)
+  seqs = split_lib.annotated_boxes(cfg, seqs, nusc)
   reader = nuscenes_reader.Reader(nusc)
   restrict = fed_pairs(seqs, lambda s: {v: k for k, v in reader.track_ids(s).items()})
   gt = evaluate.tracking_ground_truth(nusc, eval_set, restrict)
-  groups = track_lib.group_scenes(seqs, tuple(cfg.data.cameras))
+  groups = split_lib.group_scenes(seqs, tuple(cfg.data.cameras))
   return EvalSet(name, nusc, eval_set, cfg, seqs, groups, restrict, gt)
 
 
 def gt_scenes(es: EvalSet, lookback: int, mode: str = 'camera') -> camera_tracking.Scene:
-  """All of `es` as one scene batch of ground-truth inputs [S,C,T,...] (track_lib.scene_batch,
-  each object's last sighting looked up `lookback` frames back; scene mode: by any camera)."""
+  """All of `es` as one scene batch of ground-truth inputs [S,C,T,...] (split.scene_batch with
+  gt_detections.split_extras: each object's last sighting looked up `lookback` frames back;
+  scene mode: by any camera)."""
   key = (lookback, mode)
   if key not in es.scenes:
-    es.scenes[key] = track_lib.scene_batch(es.groups, True, len(es.groups), lookback,
-                                           scene_mode=mode == 'scene')
+    es.scenes[key] = split_lib.scene_batch(
+        es.groups, len(es.groups),
+        extras=gt_detections.split_extras(lookback, scene_mode=mode == 'scene'))
   return es.scenes[key]
 
 
-def track_results(es: EvalSet, cfg_track: camera_tracking.TrackConfig,
-                  noise: gt_detections.Noise, mode: str = 'camera', merge_rule: str = 'ray'
-                  ) -> dict:
-  """The nuScenes tracking results dict of `es` tracked on perturbed ground truth.
+def tracked(es: EvalSet, cfg_track: camera_tracking.TrackConfig, noise: gt_detections.Noise,
+            mode: str = 'camera', merge_rule: str = tracker.MERGE) -> tuple[dict, object]:
+  """(the nuScenes tracking results dict, the tracker's outputs) of `es` tracked on perturbed
+  ground truth.
 
-  track_lib.track_split's steps with all scenes in one batch: scene_batch (the gt inputs, look-back
-  max_age + 1), the jitted scan (camera_tracking.track_scenes_jit, or scene_tracking.track_scenes_jit
-  in scene mode with `merge_rule`; compiled once per static config, not once per call), then
-  the command's export (track_lib.results_dicts), in memory.
+  split.track_split's steps with all scenes in one batch: scene_batch (the gt inputs, look-back
+  max_age + 1), the jitted scan (tracker.track_scenes_jit in `mode`; compiled once per static
+  config, not once per call), then the command's export (split.results_dicts), in memory.
+  outputs: tracker.track_scenes' (FrameOutput [S,C,T,M] or WorldOutput [S,T,M]), on the host.
   """
   scenes = gt_scenes(es, int(cfg_track.max_age) + 1, mode)
-  if mode == 'scene':
-    _, (out, dets) = scene_tracking.track_scenes_jit(
-        gt_detections.detect, noise, scenes, cfg_track, merge_rule=merge_rule,
-        return_detections=True)
-    dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), jax.device_get(dets))
-  else:
-    _, (out, dets) = camera_tracking.track_scenes_jit(gt_detections.detect, noise, scenes, cfg_track,
-                                               return_detections=True)
+  _, (out, dets) = tracker.track_scenes_jit(gt_detections.detect, noise, scenes, cfg_track,
+                                            mode, merge_rule, return_detections=True)
   out, dets = jax.device_get((out, dets))
-  return track_lib.results_dicts([(es.groups, out, dets)], es.sequences,
-                                 kinds=('tracking',))['tracking']
+  results = split_lib.results_dicts([(es.groups, out, dets)], es.sequences,
+                                    kinds=('tracking',))['tracking']
+  return results, out
+
+
+def track_results(es: EvalSet, cfg_track: camera_tracking.TrackConfig,
+                  noise: gt_detections.Noise, mode: str = 'camera',
+                  merge_rule: str = tracker.MERGE) -> dict:
+  """The nuScenes tracking results dict of `es` tracked on perturbed ground truth (`tracked`)."""
+  return tracked(es, cfg_track, noise, mode, merge_rule)[0]
 
 
 def scores(es: EvalSet, cfg_track: camera_tracking.TrackConfig, noise: gt_detections.Noise,
-           mode: str = 'camera', merge_rule: str = 'ray') -> dict:
+           mode: str = 'camera', merge_rule: str = tracker.MERGE) -> dict:
   """The devkit's tracking metrics (serialised TrackingMetrics) of one run on `es`."""
   results = track_results(es, cfg_track, noise, mode, merge_rule)
   metrics, _ = evaluate.evaluate_tracking(results, es.nusc, es.eval_set, gt=es.gt)

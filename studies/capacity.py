@@ -24,17 +24,15 @@ from collections.abc import Mapping, Sequence
 import json
 import pathlib
 
-import jax
 import numpy as np
 
 from cftrack_jax.configs import paper_nuscenes
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import evaluate
-from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import defaults as tracker_defaults
-from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import tracker
 from studies import association
 
 SLOTS = (128, 256, 512)
@@ -70,13 +68,7 @@ def run_row(es: association.EvalSet, base: Mapping, noise: gt_detections.Noise,
             num_slots: int, max_age: int, merge_rule: str) -> dict:
   """One scene-mode run on `es`: the devkit's AMOTA, MOTA, IDS, recall and the summed Lost."""
   cfg = camera_tracking.TrackConfig.from_config(base, num_slots=num_slots, max_age=max_age)
-  scenes = association.gt_scenes(es, max_age + 1, 'scene')
-  _, (out, dets) = scene_tracking.track_scenes_jit(gt_detections.detect, noise, scenes, cfg,
-                                                   merge_rule=merge_rule, return_detections=True)
-  out, dets = jax.device_get((out, dets))
-  dets = jax.tree.map(lambda x: np.swapaxes(x, 1, 2), dets)
-  results = track_lib.results_dicts([(es.groups, out, dets)], es.sequences,
-                                    kinds=('tracking',))['tracking']
+  results, out = association.tracked(es, cfg, noise, 'scene', merge_rule)
   m, _ = evaluate.evaluate_tracking(results, es.nusc, es.eval_set, gt=es.gt)
   m = m.serialize()
   row = {k: float(m[k]) for k in ('amota', 'mota', 'ids', 'recall')}
@@ -90,7 +82,7 @@ def study(roots: Sequence[str], version: str, slots: Sequence[int], ages: Sequen
   and each dataroot's `demand`. Written to `out` (JSON) after every row, so that a killed study
   keeps its finished rows, which a rerun with the same `out` does not run again."""
   base = tracker_defaults.track_config()
-  merge_rule = str(base.merge)
+  merge_rule = tracker.merge_of(base)
   path = pathlib.Path(out) if out else None
   report = json.loads(path.read_text()) if path and path.exists() else {}
   report.setdefault('rows', [])

@@ -39,6 +39,7 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import soft as soft_tracking
+from cftrack_jax.tracking import tracker
 from studies import association
 from studies.configs import association as study_config
 
@@ -88,7 +89,7 @@ def labelled(es: association.EvalSet, noise: dict, seeds, mode: str, lookback: i
 
 
 def loss(theta, frames, dets, inst, truth, cfg: camera_tracking.TrackConfig, mode: str,
-         clip_frames: int, merge_rule: str = 'ray', max_detections: int | None = None,
+         clip_frames: int, merge_rule: str = tracker.MERGE, max_detections: int | None = None,
          temperature=1.0, straight_through: bool = False, state_weight: float = 0.0):
   """[] the clip loss of `labelled`'s data, clips of clip_frames frames; state_weight > 0
   (scene mode) adds the state terms on the true centres `truth`."""
@@ -125,7 +126,7 @@ def _fit(theta, frames, dets, inst, truth, cfg, mode, clip_frames, merge_rule, m
 
 
 def fit(data, cfg: camera_tracking.TrackConfig, mode: str, clip_frames: int, steps: int = 150,
-        lr: float = 0.05, merge_rule: str = 'ray', max_detections: int | None = None,
+        lr: float = 0.05, merge_rule: str = tracker.MERGE, max_detections: int | None = None,
         straight_through: bool = False, state_weight: float = 0.0) -> dict:
   """Adam on the clip loss from INIT: the fitted WEIGHTS (the dustbin u as 'max_cost'), in
   scene mode also the GAINS, and the loss at the first and the last step.
@@ -160,7 +161,7 @@ def paired(rows: dict, base: str) -> dict:
 
 
 def evaluate_rows(es: association.EvalSet, mode: str, base: dict, rows: dict, seeds,
-                  noise: dict, merge_rule: str = 'ray', log=print) -> dict:
+                  noise: dict, merge_rule: str = tracker.MERGE, log=print) -> dict:
   """{row: [metrics per seed]} of the hard tracker at base + each row's overrides on `es`."""
   out = {}
   for name, over in rows.items():
@@ -184,7 +185,7 @@ NOISE_SOURCES = {
 
 
 def noise_sources(es: association.EvalSet, mode: str, base: dict, noise: dict, seed: int,
-                  merge_rule: str = 'ray') -> dict:
+                  merge_rule: str = tracker.MERGE) -> dict:
   """{removed: {'amota', 'ids'}}: pixel-only on `es` under `noise` with each NOISE_SOURCES
   entry's errors set to 0 (one noise seed)."""
   cfg = camera_tracking.TrackConfig.from_config(base, alpha=1.0, beta=0.0, delta=0.0)

@@ -15,6 +15,7 @@ from cftrack_jax import cli
 from cftrack_jax.data import synth
 from cftrack_jax.evaluation import demo
 from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.tracking import split as split_lib
 from cftrack_jax.training import checkpoint as ckpt_lib
 from studies import demo_curve
 
@@ -58,7 +59,7 @@ def test_demo_end_to_end(synth_root, tmp_path, monkeypatch):
   run = json.loads((work / 'results' / 'run.json').read_text())
   lengths = [n['nbr_samples'] for n in json.loads(
       (synth_root / 'v1.0-mini' / 'scene.json').read_text()) if n['name'] in run['scenes']]
-  [dets] = track_lib.load_detections(work / 'results' / 'detections.npz')
+  [dets] = split_lib.load_detections(work / 'results' / 'detections.npz')
   assert len(set(lengths)) == 2 and dets.valid.shape[2] == max(lengths)
   assert all(not dets.valid[s, 0, n:].any() for s, n in enumerate(lengths))
   assert dets.valid[:, 0, :min(lengths)].sum() > 0

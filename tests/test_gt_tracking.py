@@ -46,6 +46,7 @@ from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.nuscenes import export
 from cftrack_jax.nuscenes import validate
 from cftrack_jax.tracking import camera as camera_tracking
+from cftrack_jax.tracking import split as split_lib
 from studies import association as ab
 
 SPLIT = 'mini_val'
@@ -208,8 +209,9 @@ def test_scene_batches_key_their_own_noise(tracked):
   # of the same scenes at different places draw different noise.
   es, _, _ = tracked
   n = len(es.groups)
-  first = track_lib.scene_batch(es.groups, True, n, first=0).extra.index
-  later = track_lib.scene_batch(es.groups, True, n, first=n).extra.index
+  extras = gt_detections.split_extras()
+  first = split_lib.scene_batch(es.groups, n, first=0, extras=extras).extra.index
+  later = split_lib.scene_batch(es.groups, n, first=n, extras=extras).extra.index
   assert not set(np.ravel(first)) & set(np.ravel(later))
   assert len(set(np.ravel(first))) == np.size(first)
 

@@ -24,6 +24,7 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.tracking import split as split_lib
 
 SPLIT = 'mini_val'
 NOISE = 'center_px=12,depth_m=1.5,velocity_mps=1.0,drop=0.15,fp=3,seed=7'
@@ -48,7 +49,7 @@ def noisy_run(synth_root, synth_nusc, gt_cache, tmp_path_factory):
   cfg = _config(synth_root, gt_cache)
   track_lib.track(cfg, out, detections='gt', noise=NOISE, split=SPLIT, nusc=synth_nusc)
   metrics = evaluate.evaluate(out, synth_root, 'v1.0-mini', SPLIT, nusc=synth_nusc, render=False)
-  seqs = track_lib.load_split(cfg, SPLIT)
+  seqs = split_lib.load_split(cfg, SPLIT)
   return out, metrics, seqs
 
 
@@ -60,8 +61,8 @@ def test_split_has_scenes_of_unequal_length(noisy_run):
 
 def test_padding_frames_detect_nothing(noisy_run):
   out, _, seqs = noisy_run
-  [dets] = track_lib.load_detections(out / 'detections.npz')        # one batch: [S,C,T,K]
-  groups = track_lib.group_scenes(seqs, ('CAM_FRONT',))
+  [dets] = split_lib.load_detections(out / 'detections.npz')        # one batch: [S,C,T,K]
+  groups = split_lib.group_scenes(seqs, ('CAM_FRONT',))
   for s, [seq] in enumerate(groups):
     n = seq.num_frames
     assert not dets.valid[s, 0, n:].any(), seq.scene_name
@@ -88,13 +89,14 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
   copies. Same results as one batch of 4: the noise of every (scene, camera, frame) is keyed by
   its place in the split, not in the batch."""
   cfg = _config(synth_root, gt_cache)
-  seqs = track_lib.annotated_boxes(cfg, track_lib.load_split(cfg, 'all'), synth_nusc)
+  seqs = split_lib.annotated_boxes(cfg, split_lib.load_split(cfg, 'all'), synth_nusc)
   assert len({s.num_frames for s in seqs}) == 3
   noise = gt_detections.Noise.parse(NOISE)
+  extras = gt_detections.split_extras(lookback=cfg.track.max_age + 1)   # camera mode
   texts = []
   for spb in (3, 4):
-    results, timing = track_lib.track_split(cfg, seqs, gt_detections.detect, noise, spb,
-                                            with_gt=True)
+    results, timing = split_lib.track_split(cfg, seqs, gt_detections.detect, noise, spb,
+                                            extras=extras)
     assert len(results) == (2 if spb == 3 else 1)
     if spb == 3:
       _, out, dets = results[1]
@@ -102,7 +104,7 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
       # The second batch was read while the device tracked the first (timing.json's hidden
       # host time): some of the host time, never more than all of it.
       assert 0 < timing['batch_host_hidden_s'] <= timing['batch_host_s']
-    track_lib.write_results(results, seqs, tmp_path / str(spb))
+    split_lib.write_results(results, seqs, tmp_path / str(spb))
     texts.append({k: (tmp_path / str(spb) / f'{k}_results.json').read_text()
                   for k in ('tracking', 'detection')})
   assert texts[0] == texts[1]

@@ -36,6 +36,8 @@ from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import defaults as tracker_defaults
 from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import split as split_lib
+from cftrack_jax.tracking import tracker
 from cftrack_jax.tracking import world
 from tests.conftest import CAMERAS6
 
@@ -329,19 +331,19 @@ def test_network_in_scene_mode(small_cfg_factory, tmp_path):
   cfg = small_cfg_factory()
   cfg.track.mode = 'scene'
   cfg.track.track_thresh = cfg.track.new_thresh = cfg.track.pre_thresh = 0.0
-  seqs = track_lib.load_split(cfg, 'mini_val')
+  seqs = split_lib.load_split(cfg, 'mini_val')
   variables = network.init_variables(cfg, jax.random.PRNGKey(0))
   # Untrained dims are <= 0, which decoding drops (CenterFusion's rule): start them at 2 m.
   dim = variables['params']['primary']['dim']['conv1']
   dim['bias'] = jnp.full_like(dim['bias'], 2.0)
   dim['kernel'] = jnp.zeros_like(dim['kernel'])
-  results, _ = track_lib.track_split(cfg, seqs, inference.make_detect_fn(cfg), variables, 4)
+  results, _ = split_lib.track_split(cfg, seqs, inference.make_detect_fn(cfg), variables, 4)
   [(groups, out, dets)] = results
   assert isinstance(out, scene_tracking.WorldOutput) and out.valid.shape[:2] == (2, 7)
   for s, [seq] in enumerate(groups):
     assert not dets.valid[s, 0, seq.num_frames:].any()       # padding: nothing detected
     assert not out.valid[s, seq.num_frames:].any() and out.valid[s, :seq.num_frames].any()
-  content = track_lib.results_dicts(results, seqs, ('tracking',))['tracking']['results']
+  content = split_lib.results_dicts(results, seqs, ('tracking',))['tracking']['results']
   assert sum(map(len, content.values())) > 0
 
 
@@ -374,7 +376,7 @@ def test_smoothing_is_refused_where_it_cannot_apply():
     camera_tracking.TrackConfig.from_config({'smooth_location': 1.0})
   cfg = synthetic_small.get_config()
   cfg.track.mode, cfg.track.smooth_velocity = 'camera', 0.5
-  with pytest.raises(track_lib.TrackError, match='smooth_velocity = 0.5 needs cfg.track.mode'):
-    track_lib.track_mode(cfg)
+  with pytest.raises(tracker.TrackError, match='smooth_velocity = 0.5 needs cfg.track.mode'):
+    tracker.mode_of(cfg.track)
   cfg.track.mode = 'scene'
-  assert track_lib.track_mode(cfg) == 'scene'
+  assert tracker.mode_of(cfg.track) == 'scene'

@@ -16,6 +16,7 @@ from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 from cftrack_jax.detections import gt
 from cftrack_jax.tracking import camera as camera_tracking
+from cftrack_jax.tracking import tracker
 
 T, O, M, HW = 8, 8, 12, (32, 64)
 CALIB = np.array([[800.0, 0, 800, 0], [0, 800, 450, 0], [0, 0, 1, 0]], np.float32)
@@ -80,11 +81,11 @@ def _stack_cameras(*scenes):
 
 
 def test_padded_frames_are_no_ops_and_no_recompilation():
-  fn = camera_tracking.track_scenes_jit
+  fn = tracker.track_scenes_jit
   padded = scene_of(5, num_frames=T, n_frames=T - 3)    # 3 padding frames at the end
   before = fn._cache_size()
-  state_p, out_p = fn(gt.detect, NOISY, _stack_cameras(padded, scene_of(6)), CFG)
-  fn(gt.detect, NOISY, _stack_cameras(scene_of(7), scene_of(8)), CFG)
+  state_p, out_p = fn(gt.detect, NOISY, _stack_cameras(padded, scene_of(6)), CFG, 'camera')
+  fn(gt.detect, NOISY, _stack_cameras(scene_of(7), scene_of(8)), CFG, 'camera')
   assert fn._cache_size() == before + 1                  # one compile for both batches
   assert not np.asarray(out_p.valid)[0, 0, T - 3:].any()
   # The padded scene's final state is the state after its last real frame (python loop).
@@ -98,7 +99,7 @@ def test_padded_frames_are_no_ops_and_no_recompilation():
 
 def test_cameras_draw_disjoint_ids():
   scenes = [scene_of(9, id_base=int(camera_tracking.camera_id_base(c))) for c in range(2)]
-  _, out = camera_tracking.track_scenes_jit(gt.detect, NOISY, _stack_cameras(*scenes), CFG)
+  _, out = tracker.track_scenes_jit(gt.detect, NOISY, _stack_cameras(*scenes), CFG, 'camera')
   ids = [set(np.asarray(out.id)[0, c][np.asarray(out.valid)[0, c]].tolist()) for c in range(2)]
   assert ids[0] and ids[1] and not ids[0] & ids[1]
   assert all(1 <= i < camera_tracking.ID_BLOCK for i in ids[0])
@@ -353,13 +354,13 @@ def test_a_detectors_overflow_is_counted_on_every_real_frame():
 
 def test_capacity_warnings_name_the_scenes_and_the_key():
   from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.evaluation import track as track_lib  # pylint: disable=g-import-not-at-top
-  lost = {'scene-1': dict.fromkeys(track_lib.CAPACITIES, 0),
-          'scene-2': dict.fromkeys(track_lib.CAPACITIES, 0)}
-  assert not track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  from cftrack_jax.tracking import split as split_lib  # pylint: disable=g-import-not-at-top
+  lost = {'scene-1': dict.fromkeys(split_lib.CAPACITIES, 0),
+          'scene-2': dict.fromkeys(split_lib.CAPACITIES, 0)}
+  assert not split_lib.capacity_warnings(lost, synthetic_small.get_config())
   lost['scene-1']['detections'], lost['scene-2']['detections'] = 4, 7
   lost['scene-2']['radar_points'] = 12
-  lines = track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  lines = split_lib.capacity_warnings(lost, synthetic_small.get_config())
   assert len(lines) == 2
   assert lines[0].startswith('warning: 11 detections') and 'scene-1 (4), scene-2 (7)' in lines[0]
   assert 'raise --config.decode.K (now 32)' in lines[0]

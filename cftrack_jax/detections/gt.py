@@ -43,6 +43,7 @@ import numpy as np
 from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 from cftrack_jax.tracking import camera as camera_tracking
+from cftrack_jax.tracking import split
 
 NOISE_KEYS = ('center_px', 'depth_m', 'velocity_mps', 'drop', 'fp', 'seed')
 NEW_SHIFT = -1e5   # full-res px: the displacement of an object with no earlier sighting
@@ -334,6 +335,48 @@ def scene_last_seen(boxes_seqs, cam_to_global, calib, lookback: int = 3, sightin
   return out
 
 
+def scene_inputs(group, index_base: int, lookback: int = 3,
+                 scene_mode: bool = False) -> list[GTInput]:
+  """The gt detector's per-frame inputs [T,...] of each camera of one scene (its `evaluated`
+  boxes); camera c's noise indices start at index_base + c * T.
+
+  group: the scene's pipeline.SequenceData, one per camera (padded to T frames); lookback: how
+  many frames back an object's last sighting is looked for (the tracker's max_age + 1: a track
+  that coasts max_age frames is met again where it was last seen); scene_mode: the sighting by
+  any camera of the scene (`scene_last_seen`), else by the same camera (`last_seen`).
+  """
+  t = group[0].frames.valid.shape[0]
+  per_frame = lambda b: [jax.tree.map(lambda x, f=f: np.asarray(x[f]), b) for f in range(t)]
+  boxes = [evaluated(seq.boxes) for seq in group]
+  frames = [per_frame(b) for b in boxes]
+  if scene_mode:
+    poses = np.stack([np.asarray(s.frames.ego_to_global, np.float64)
+                      @ np.asarray(s.frames.cam_to_ego, np.float64) for s in group])
+    seen = scene_last_seen(frames, poses, np.stack([s.frames.calib[0] for s in group]), lookback,
+                           sightings=[per_frame(s.boxes) for s in group])
+  else:
+    seen = [last_seen(f, lookback) for f in frames]
+  return [GTInput(boxes=b, pre_boxes=split.stack(p),
+                  index=np.arange(index_base + c * t, index_base + (c + 1) * t, dtype=np.int32))
+          for c, (b, p) in enumerate(zip(boxes, seen))]
+
+
+def split_extras(lookback: int = 3, scene_mode: bool = False) -> split.Extras:
+  """The gt detector's inputs as split.track_split's extras: (scene groups, first) -> GTInput
+  [S,C,T,...] (`scene_inputs`), scene s's noise indices starting at (first + s) * C * T, so that
+  every (scene, camera, frame) of a split keys its own noise draws, whatever the batch.
+
+  lookback, scene_mode: scene_inputs'; for a tracker of max_age in mode m, max_age + 1 and
+  m == 'scene'.
+  """
+  def extras(groups, first: int):
+    return split.stack([
+        split.stack(scene_inputs(group, (first + g) * len(group) * group[0].frames.valid.shape[0],
+                                 lookback, scene_mode))
+        for g, group in enumerate(groups)])
+  return extras
+
+
 def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
              index_base: int = 0, down_ratio: int = 4, lookback: int = 3):
   """camera_tracking.Scene of one (scene, camera) sequence of ground truth, padded to num_frames.
@@ -362,5 +405,5 @@ def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
                               r.image_size, input_hw, down_ratio, valid=f < n))
     extras.append(GTInput(boxes=boxes[min(f, n - 1)], pre_boxes=seen[min(f, n - 1)],
                           index=np.int32(index_base + f)))
-  stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
-  return camera_tracking.Scene(frames=stack(frames), extra=stack(extras), id_base=np.int32(id_base))
+  return camera_tracking.Scene(frames=split.stack(frames), extra=split.stack(extras),
+                               id_base=np.int32(id_base))

@@ -31,9 +31,9 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import file
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import summary
-from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.nuscenes import export
 from cftrack_jax.tracking import camera
+from cftrack_jax.tracking import split as split_lib
 
 VARIANTS = ('pixel', 'pixel_depth', 'pixel_velocity', 'full', 'hungarian')
 COLUMNS = ('amota', 'amotp', 'mota', 'motar', 'recall', 'ids', 'frag')
@@ -75,15 +75,15 @@ def ablation_from_results(results_dir, dataroot, version: str, split: str, varia
   cfg.dataroot, cfg.version = str(dataroot), version
   if nusc is None:
     nusc = nuscenes_reader.load_nuscenes(version, dataroot)
-  seqs = track_lib.load_split(cfg, split)
-  recorded = track_lib.load_detections(results_dir / 'detections.npz')
+  seqs = split_lib.load_split(cfg, split)
+  recorded = split_lib.load_detections(results_dir / 'detections.npz')
   gt = evaluate.tracking_ground_truth(nusc, split)
   table = {}
   for variant in variants:
-    results, _ = track_lib.track_split(cfg, seqs, file.replay, None,
+    results, _ = split_lib.track_split(cfg, seqs, file.replay, None,
                                        run['scenes_per_batch'], extras=recorded,
                                        track_cfg=variant_track_config(variant, cfg.track))
-    content = track_lib.results_dicts(results, seqs, kinds=('tracking',))['tracking']
+    content = split_lib.results_dicts(results, seqs, kinds=('tracking',))['tracking']
     out = results_dir / 'ablation' / variant
     export.write_results(out / evaluate.RESULT_FILES['tracking'], content)
     metrics, _ = evaluate.evaluate_tracking(content, nusc, split, out_dir=out, gt=gt)

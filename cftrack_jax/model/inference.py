@@ -1,7 +1,7 @@
 """The network as a tracker's `detect_fn`: forward (prediction-driven fusion) -> decode.
 
     detect = make_detect_fn(config)
-    state, outputs = tracking.track_scenes_jit(detect, variables, scenes, track_cfg)
+    state, outputs = tracker.track_scenes_jit(detect, variables, scenes, track_cfg, mode)
 
 `detect(variables, frame, pre_hm, pre_image, extra)` runs CFTrackNet on one frame (batch of one
 inside the scan; `vmap` over scenes and cameras batches it), with the frustum fusion driven by

@@ -38,7 +38,8 @@ Conventions that differ from the flags of CenterTrack's code:
 `track_scene` is one `lax.scan` over the (padded) frames of a scene; padded frames (frame.valid
 False) leave the state untouched, detect nothing (`step` masks detect_fn's output) and report
 nothing. `track_scenes` vmaps it over scenes and
-cameras; `track_scene_loop` runs the same jitted `step` from Python, frame by frame.
+cameras (tracker.track_scenes, the one entry point of both modes, runs it jitted);
+`track_scene_loop` runs the same jitted `step` from Python, frame by frame.
 """
 
 from __future__ import annotations
@@ -421,7 +422,6 @@ def track_scenes(detect_fn: DetectFn, params, scenes: Scene, cfg: TrackConfig,
 
 _STATIC = dict(static_argnums=0, static_argnames='return_detections')
 track_scene_jit = jax.jit(track_scene, **_STATIC)
-track_scenes_jit = jax.jit(track_scenes, **_STATIC)
 step_jit = jax.jit(step, **_STATIC)
 
 
@@ -447,4 +447,4 @@ __all__ = ['ID_BLOCK', 'CAPACITY', 'TrackConfig', 'FrameOutput', 'Lost', 'detect
            'init_state', 'render_pre_hm', 'coast', 'Slots', 'birth_order', 'lifecycle',
            'elapsed', 'take_where', 'reported', 'frame_output', 'update', 'step', 'track_scene',
            'track_scenes', 'track_scene_loop', 'camera_id_base', 'track_scene_jit',
-           'track_scenes_jit', 'step_jit']
+           'step_jit']

@@ -25,7 +25,7 @@ global frame (`WorldTracks`) and runs every camera of a sample in one step:
    of its prediction (`smoothed`: an exponential filter of each; 0 is CenterTrack's update).
 
 Ids are unique per scene with no camera blocks (one counter). The outputs (`WorldOutput`) are
-global boxes, one per object per sample, exported as they are (cftrack_jax/evaluation/track.py).
+global boxes, one per object per sample, exported as they are (split.results_dicts).
 """
 
 from __future__ import annotations
@@ -328,7 +328,7 @@ def track_scene(detect_fn: camera_tracking.DetectFn, params, scene: camera_track
                 cfg: camera_tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
   """Tracks one scene (all C cameras) as ONE lax.scan over its samples.
 
-  scene: camera_tracking.Scene with leaves [C,T,...] (cftrack_jax/evaluation/track.py's layout; id_base unused).
+  scene: camera_tracking.Scene with leaves [C,T,...] (split.scene_batch's layout; id_base unused).
   Returns (final WorldTracks, WorldOutput [T,M]) or (..., (WorldOutput [T,M], Detections
   [T,C,K])) with return_detections.
   """
@@ -345,10 +345,8 @@ def track_scene(detect_fn: camera_tracking.DetectFn, params, scene: camera_track
 
 def track_scenes(detect_fn: camera_tracking.DetectFn, params, scenes: camera_tracking.Scene,
                  cfg: camera_tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
-  """track_scene vmapped over scenes: Scene leaves [S,C,T,...] -> WorldOutput [S,T,M]."""
+  """track_scene vmapped over scenes: Scene leaves [S,C,T,...] -> WorldOutput [S,T,M]
+  (tracker.track_scenes, the one entry point of both modes, runs it jitted)."""
   one = lambda s: track_scene(detect_fn, params, s, cfg, merge_rule, return_detections)
   return jax.vmap(one)(scenes)
 
-
-track_scenes_jit = jax.jit(track_scenes, static_argnums=0,
-                           static_argnames=('merge_rule', 'return_detections'))

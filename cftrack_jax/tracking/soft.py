@@ -72,9 +72,9 @@ from cftrack_jax.core import types
 from cftrack_jax.tracking import association
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import scene as scene_tracking
+from cftrack_jax.tracking import tracker
 from cftrack_jax.tracking import world
 
-MODES = ('camera', 'scene')
 MIN_EXIST = 1e-6   # the existence floor inside log e (a slot opened with no birth mass)
 
 
@@ -367,8 +367,9 @@ def init_soft(mode: str, num_slots: int, frames: types.Frame) -> SoftState:
 
 
 def track_clips(sw: SoftWeights, frames: types.Frame, dets: types.Detections, det_inst, reset,
-                cfg: camera_tracking.TrackConfig, mode: str = 'camera', merge_rule: str = 'ray',
-                num_iters: int = 20, max_detections: int | None = None, det_truth=None):
+                cfg: camera_tracking.TrackConfig, mode: str = 'camera',
+                merge_rule: str = tracker.MERGE, num_iters: int = 20,
+                max_detections: int | None = None, det_truth=None):
   """The soft tracker over one sequence as ONE lax.scan, restarted where `reset` [T] is True.
 
   Camera mode: frames [T,...], dets [T,K], det_inst [T,K]; scene mode: frames, dets and
@@ -377,8 +378,8 @@ def track_clips(sw: SoftWeights, frames: types.Frame, dets: types.Detections, de
   scene mode [T,C,K,3] the true centres for the state terms (scene_update). Returns (outputs
   [T,M]: FrameOutput or WorldOutput, ClipTerms [T]).
   """
-  if mode not in MODES:
-    raise ValueError(f'soft tracker mode must be one of {MODES}, got {mode!r}')
+  if mode not in tracker.MODES:
+    raise ValueError(f'soft tracker mode must be one of {tracker.MODES}, got {mode!r}')
   if det_truth is not None and mode != 'scene':
     raise ValueError('the state terms (det_truth) are scene mode\'s')
   init = init_soft(mode, cfg.num_slots, jax.tree.map(lambda x: x[0], frames))
@@ -410,7 +411,7 @@ def clip_resets(num_frames: int, clip_frames: int) -> jax.Array:
   return jnp.arange(num_frames) % clip_frames == 0
 
 
-__all__ = ['MODES', 'SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
+__all__ = ['SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
            'state_terms', 'camera_update', 'scene_update', 'init_soft', 'track_clips',
            'clip_loss',
            'clip_resets']

@@ -73,7 +73,7 @@ def get_config() -> ml_collections.ConfigDict:
   ca.straight_through = False    # soft_tracking.SoftWeights.straight_through of the fits
   ca.state_weight = 1.0          # scene mode: the state terms' weight (1/m) in the clip loss
   ca.longer_max_age = 6          # scene mode: two rows also run at this max_age (not fitted)
-  ca.merge = 'ray'               # scene mode's duplicate rule
+  ca.merge = tracker_defaults.track_config().merge   # scene mode's duplicate rule
   ca.max_detections = 128        # scene mode: merged detections per sample in the soft plan
   ca.num_slots = ml_collections.ConfigDict(dict(camera=64, scene=128))
   ca.track = tracker_defaults.track_config()
