@@ -81,7 +81,7 @@ def _box_area(bbox):
   return (bbox[..., 2] - bbox[..., 0]) * (bbox[..., 3] - bbox[..., 1])
 
 
-class Slots(NamedTuple):
+class CostInputs(NamedTuple):
   """What the cost reads of one side of the match, one array per scalar component, [N] each.
 
   x, y: the position compared (detections: centre + displacement, i.e. where the detection was
@@ -101,21 +101,23 @@ class Slots(NamedTuple):
   valid: jax.Array
 
 
-def detection_slots(dets: types.Detections) -> Slots:
+def detection_inputs(dets: types.Detections) -> CostInputs:
   prev = dets.center + dets.tracking
   v = dets.velocity
-  return Slots(x=prev[..., 0], y=prev[..., 1], depth=dets.depth, vx=v[..., 0], vy=v[..., 1],
-               vz=v[..., 2], area=_box_area(dets.bbox), cls=dets.cls, valid=dets.valid)
+  return CostInputs(x=prev[..., 0], y=prev[..., 1], depth=dets.depth, vx=v[..., 0],
+                    vy=v[..., 1], vz=v[..., 2], area=_box_area(dets.bbox), cls=dets.cls,
+                    valid=dets.valid)
 
 
-def track_slots(tracks: types.TrackState, dt=0.0) -> Slots:
+def track_inputs(tracks: types.TrackState, dt=0.0) -> CostInputs:
   v = tracks.velocity
-  return Slots(x=tracks.center[..., 0], y=tracks.center[..., 1],
-               depth=tracks.depth + v[..., 2] * dt, vx=v[..., 0], vy=v[..., 1], vz=v[..., 2],
-               area=_box_area(tracks.bbox), cls=tracks.cls, valid=tracks.id >= 0)
+  return CostInputs(x=tracks.center[..., 0], y=tracks.center[..., 1],
+                    depth=tracks.depth + v[..., 2] * dt, vx=v[..., 0], vy=v[..., 1],
+                    vz=v[..., 2], area=_box_area(tracks.bbox), cls=tracks.cls,
+                    valid=tracks.id >= 0)
 
 
-def pair_costs(a: Slots, b: Slots, alpha, beta, delta, gate: str = 'area',
+def pair_costs(a: CostInputs, b: CostInputs, alpha, beta, delta, gate: str = 'area',
                radius=0.0, max_cost=None) -> Costs:
   """The cost and the gates of every pair of `a` (detections) and `b` (tracks), elementwise.
 
@@ -160,8 +162,8 @@ def pairwise_costs(dets: types.Detections, tracks: types.TrackState, alpha, beta
     max_cost: None or [] the dustbin gate (`pair_costs`).
   Returns: Costs with [K,M] arrays.
   """
-  a = jax.tree.map(lambda x: x[:, None], detection_slots(dets))
-  b = jax.tree.map(lambda x: x[None, :], track_slots(tracks, dt))
+  a = jax.tree.map(lambda x: x[:, None], detection_inputs(dets))
+  b = jax.tree.map(lambda x: x[None, :], track_inputs(tracks, dt))
   return pair_costs(a, b, alpha, beta, delta, gate=gate, radius=radius, max_cost=max_cost)
 
 
@@ -312,7 +314,7 @@ def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, be
   is_static = [w is None or isinstance(w, (int, float)) for w in weights]
   traced = [jnp.asarray(w, jnp.float32) for w, s in zip(weights, is_static) if not s]
 
-  def batched(det: Slots, trk: Slots, traced):
+  def batched(det: CostInputs, trk: CostInputs, traced):
     it = iter(traced)
     w = [v if s else next(it)[:, None] for v, s in zip(weights, is_static)]  # [B,1] if traced
     rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1)[..., None], det)   # [K,B,1]
@@ -325,7 +327,7 @@ def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, be
     b, k = det.valid.shape
     return _greedy_loop(row_cost, _num_rows(det.valid), (b, k, trk.valid.shape[1]))
 
-  return _batch_native(batched)(detection_slots(dets), track_slots(tracks, dt), traced)
+  return _batch_native(batched)(detection_inputs(dets), track_inputs(tracks, dt), traced)
 
 
 def _greedy_method(method: str) -> str:

@@ -96,14 +96,14 @@ def _one(params, outputs, t: types.Targets, boxes: types.Boxes, pre_boxes: types
   full-resolution pixels.
   """
   scale = jnp.abs(trans_input[0, 0]) / down_ratio         # output px per full-res px
-  dets = association.detection_slots(peak_detections(outputs, t, boxes, trans_input, aug_scale,
+  dets = association.detection_inputs(peak_detections(outputs, t, boxes, trans_input, aug_scale,
                                                      input_hw, down_ratio))
   bbox, ok = targets_lib.map_boxes(pre_boxes.bbox, trans_input, input_hw)
   pre_ct = jnp.stack([(bbox[:, 0] + bbox[:, 2]) / 2, (bbox[:, 1] + bbox[:, 3]) / 2], -1)
   pre_ct = pre_ct / down_ratio / scale
   known = pre_boxes.velocity_mask & jnp.all(jnp.isfinite(pre_boxes.velocity), -1)
   pv = jnp.where(known[:, None], pre_boxes.velocity, 0.0)
-  tracks = association.Slots(          # depth moved by vz * dt, as the tracker does
+  tracks = association.CostInputs(          # depth moved by vz * dt, as the tracker does
       x=pre_ct[:, 0], y=pre_ct[:, 1], depth=pre_boxes.depth + pv[:, 2] * pre_dt,
       vx=pv[:, 0], vy=pv[:, 1],
       vz=pv[:, 2], area=jnp.zeros_like(pre_boxes.depth), cls=pre_boxes.cls,

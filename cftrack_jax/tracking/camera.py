@@ -227,8 +227,9 @@ def render_pre_hm(state: types.TrackState, trans_input, input_hw,
 
 
 # ----------------------------------------------------------------------------- update
-def coast(state: types.TrackState, calib, dt) -> types.TrackState:
-  """Moves every slot by its velocity over dt (camera assumed static; see module docstring)."""
+def propagate(state: types.TrackState, calib, dt) -> types.TrackState:
+  """Moves every slot by its velocity over dt (cfg.track.propagate: the camera assumed static;
+  see the module docstring)."""
   loc = state.location + state.velocity * dt
   ok = loc[:, 2] > 0.5
   loc = jnp.where(ok[:, None], loc, state.location)
@@ -325,6 +326,36 @@ def take_where(take, new, old):
   return jnp.where(take.reshape(take.shape + (1,) * (new.ndim - 1)), new, old)
 
 
+def prepared(state: types.TrackState, dets: types.Detections, frame: types.Frame,
+             cfg: TrackConfig) -> tuple[types.Detections, jax.Array, types.TrackState]:
+  """What a frame's association and update read: (dets valid only above track_thresh
+  (CenterTrack's out_thresh), dt [] seconds since the tracks' last update (`elapsed`), the
+  tracks an unmatched slot keeps: moved to now by `propagate` with cfg.propagate, else as they
+  are)."""
+  dt = elapsed(state, frame.timestamp)
+  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  return dets, dt, propagate(state, frame.calib, dt) if cfg.propagate else state
+
+
+# The TrackState fields a taking slot copies from its detection (`after`).
+TAKEN = ('cls', 'center', 'bbox', 'depth', 'velocity', 'score', 'location', 'dim', 'rot_y',
+         'attribute')
+
+
+def after(state: types.TrackState, slots: Slots, dets: types.Detections, frame: types.Frame,
+          old: types.TrackState, **values) -> types.TrackState:
+  """The tracks after a frame's lifecycle `slots`: each taking slot copies its detection's
+  TAKEN fields, every other slot keeps `old`'s (`prepared`); `values` gives some of those fields
+  [M,...] instead (the soft tracker's expectations). Ids, ages and the counter are the slots';
+  pre_image and time the frame's."""
+  from_det = jax.tree.map(lambda x: x[slots.src], dets)
+  pick = lambda name: take_where(slots.take, getattr(from_det, name), getattr(old, name))
+  return state.replace(
+      id=slots.id, **{name: values[name] if name in values else pick(name) for name in TAKEN},
+      age=slots.age, active=slots.active, next_id=slots.next_id,
+      pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
+
+
 def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
            cfg: TrackConfig, dets_lost=0) -> tuple[types.TrackState, FrameOutput]:
   """One tracker step (CenterTrack's Tracker.step with fixed shapes).
@@ -335,25 +366,12 @@ def update(state: types.TrackState, dets: types.Detections, frame: types.Frame,
       detections the detector could not hold (Lost.detections).
   Returns: (new state, FrameOutput of this frame). A padded frame returns `state` unchanged.
   """
-  dt = elapsed(state, frame.timestamp)
-  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  dets, dt, old = prepared(state, dets, frame, cfg)
   r2c, c2r = association.associate(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
                                    radius=cfg.radius, matcher=cfg.matcher, dt=dt,
                                    max_cost=cfg.max_cost)
   slots = lifecycle(state, dets, r2c, c2r, cfg)
-  from_det = jax.tree.map(lambda x: x[slots.src], dets)
-  old = coast(state, frame.calib, dt) if cfg.propagate else state
-  pick = lambda d, o: take_where(slots.take, d, o)
-
-  new = state.replace(
-      id=slots.id,
-      cls=pick(from_det.cls, old.cls), center=pick(from_det.center, old.center),
-      bbox=pick(from_det.bbox, old.bbox), depth=pick(from_det.depth, old.depth),
-      velocity=pick(from_det.velocity, old.velocity), score=pick(from_det.score, old.score),
-      location=pick(from_det.location, old.location), dim=pick(from_det.dim, old.dim),
-      rot_y=pick(from_det.rot_y, old.rot_y), attribute=pick(from_det.attribute, old.attribute),
-      age=slots.age, active=slots.active, next_id=slots.next_id,
-      pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
+  new = after(state, slots, dets, frame, old)
   out = frame_output(new, frame.valid, cfg, Lost.of(slots, dets_lost, frame.valid))
   return jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, state), out
 
@@ -444,7 +462,7 @@ def camera_id_base(camera_index) -> np.ndarray:
 
 
 __all__ = ['ID_BLOCK', 'CAPACITY', 'TrackConfig', 'FrameOutput', 'Lost', 'detected', 'Scene',
-           'init_state', 'render_pre_hm', 'coast', 'Slots', 'birth_order', 'lifecycle',
-           'elapsed', 'take_where', 'reported', 'frame_output', 'update', 'step', 'track_scene',
-           'track_scenes', 'track_scene_loop', 'camera_id_base', 'track_scene_jit',
-           'step_jit']
+           'init_state', 'render_pre_hm', 'propagate', 'Slots', 'birth_order', 'lifecycle',
+           'elapsed', 'take_where', 'prepared', 'TAKEN', 'after', 'reported', 'frame_output',
+           'update', 'step', 'track_scene', 'track_scenes', 'track_scene_loop', 'camera_id_base',
+           'track_scene_jit', 'step_jit']

@@ -189,8 +189,8 @@ def scene_costs(wd: WorldDetections, tracks: WorldTracks, before: types.TrackSta
   cam = wd.camera
   gather = lambda x: x[cam]                                                     # [C,M] -> [N,M]
   d = wd.dets
-  det = association.detection_slots(d.replace(velocity=wd.velocity))
-  trk = association.track_slots(before)                                          # [C,M]
+  det = association.detection_inputs(d.replace(velocity=wd.velocity))
+  trk = association.track_inputs(before)                                          # [C,M]
   v = tracks.velocity
   trk = trk._replace(depth=now.depth, vx=jnp.broadcast_to(v[:, 0], trk.vx.shape),
                      vy=jnp.broadcast_to(v[:, 1], trk.vy.shape),

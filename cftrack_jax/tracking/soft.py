@@ -76,6 +76,9 @@ from cftrack_jax.tracking import tracker
 from cftrack_jax.tracking import world
 
 MIN_EXIST = 1e-6   # the existence floor inside log e (a slot opened with no birth mass)
+# Camera mode's soft values (what the cost reads); the other TrackState fields follow the hard
+# decision (camera_tracking.after).
+CAMERA_SOFT = ('center', 'bbox', 'depth', 'velocity', 'location')
 
 
 @struct.dataclass
@@ -243,28 +246,22 @@ def camera_update(sw: SoftWeights, st: SoftState, dets: types.Detections, det_in
   """One soft step of a (scene, camera) sequence: (SoftState, (FrameOutput, ClipTerms)).
 
   dets: K detections in descending score order, det_inst [K] i32 their instances (-1: false).
-  The hard counterpart is camera_tracking.update at sw.hard(cfg).
+  The hard counterpart is camera_tracking.update at sw.hard(cfg), whose pieces it shares
+  (`prepared`, `lifecycle`, `after`): the soft values are CAMERA_SOFT's.
   """
   cfg = sw.hard(cfg)
   state = st.tracks
   dets = _zero_padding(dets, jnp.broadcast_to(frame.valid, dets.valid.shape))
-  dt = camera_tracking.elapsed(state, frame.timestamp)
-  dets = dets.replace(valid=dets.valid & (dets.score > cfg.track_thresh))
+  dets, dt, old = camera_tracking.prepared(state, dets, frame, cfg)
   costs = association.pairwise_costs(dets, state, cfg.alpha, cfg.beta, cfg.delta, gate=cfg.gate,
                                      radius=cfg.radius, dt=dt)
   lp = log_plan(costs, st.exist, sw, num_iters)
   slots, inst, terms = _bookkeeping(st, costs, dets, det_inst, cfg, lp)
-  old = camera_tracking.coast(state, frame.calib, dt) if cfg.propagate else state
-  from_det = jax.tree.map(lambda x: x[slots.src], dets)
   plan = _plan(lp)
   soft = lambda name: _blend(plan, slots, getattr(dets, name), getattr(old, name),
                              sw.straight_through)
-  pick = lambda name: camera_tracking.take_where(slots.take, getattr(from_det, name), getattr(old, name))
-  new = state.replace(
-      id=slots.id, age=slots.age, active=slots.active, next_id=slots.next_id,
-      **{n: soft(n) for n in ('center', 'bbox', 'depth', 'velocity', 'location')},
-      **{n: pick(n) for n in ('cls', 'score', 'dim', 'rot_y', 'attribute')},
-      pre_image=frame.image, time=jnp.asarray(frame.timestamp, jnp.float32))
+  new = camera_tracking.after(state, slots, dets, frame, old,
+                              **{name: soft(name) for name in CAMERA_SOFT})
   new = SoftState(tracks=new, exist=_existence(plan, st.exist, slots), inst=inst)
   new = jax.tree.map(lambda a, b: jnp.where(frame.valid, a, b), new, st)
   terms = jax.tree.map(lambda x: jnp.where(frame.valid, x, jnp.zeros_like(x)), terms)
@@ -411,7 +408,7 @@ def clip_resets(num_frames: int, clip_frames: int) -> jax.Array:
   return jnp.arange(num_frames) % clip_frames == 0
 
 
-__all__ = ['SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
+__all__ = ['CAMERA_SOFT', 'SoftWeights', 'SoftState', 'ClipTerms', 'log_plan', 'clip_terms',
            'state_terms', 'camera_update', 'scene_update', 'init_soft', 'track_clips',
            'clip_loss',
            'clip_resets']
