@@ -31,10 +31,10 @@ test-all: env
 clean:
 	rm -rf .venv .tools runs
 
-# The PyTorch checkpoint-import parity tests (tests/test_torch_parity.py). torch is not a project
-# dependency: the CPU wheel is installed into .venv on first use (pip's find-links hold it).
+# The PyTorch checkpoint-import parity tests (tests/interop/test_torch_parity.py). torch is not a
+# project dependency: the CPU wheel is installed into .venv on first use (pip's find-links hold it).
 parity: env
 	.venv/bin/python -c "import torch" 2>/dev/null || \
 	  python3 -m pip --python .venv/bin/python install torch==2.13.0
 	.venv/bin/python -c "import torch; print('parity against torch', torch.__version__)"
-	.venv/bin/python -m pytest -q -m torch tests/test_torch_parity.py
+	.venv/bin/python -m pytest -q -m torch tests/interop/test_torch_parity.py

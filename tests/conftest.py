@@ -1,11 +1,29 @@
-"""Shared test fixtures: the real nuScenes fixture and two small synthetic worlds per session.
+"""Shared test fixtures: the real nuScenes fixtures and two small synthetic worlds per session.
 
-The real fixture (scene-0916, CC BY-NC-SA 4.0, never copied into this repository) is found at
-$CFTRACK_NUSCENES_REAL, defaulting to ../shared/fixtures/nuscenes_real beside the checkout.
-The synthetic worlds (`synth_root`: CAM_FRONT, the default preset; `dense_root`: six cameras,
-the dense preset, over 100 evaluable objects in a sample) are written once per machine into
-.pytest_cache (shared between xdist workers through a file lock) and reused while the
-generator's source is unchanged.
+Layout: tests/ mirrors the package. The tests of cftrack_jax/<package>/<module>.py are in
+tests/<package>/test_<module>.py (tests/tracking/test_camera.py for cftrack_jax/tracking/camera.py;
+a module's tests may be split by topic as test_<module>_<topic>.py); those of benchmarks/ and
+studies/ in tests/benchmarks/ and tests/studies/. Files that test several packages at once are in
+tests/cli/ (the command line: one clear line for every bad input, Ctrl-C) and tests/e2e/ (whole
+chains: ground truth through the tracker and the devkit, training to the loss's floor), each with
+a docstring saying what it covers. tests/test_layers.py checks the package's import layers.
+Code the tests share (cases, builders, the toy training task) is in tests/helpers/, never in a
+test module: test modules do not import each other.
+
+Import mode: pytest's default (prepend) with an __init__.py in tests/ and in every folder below
+it, so that each test module is imported under its package name (tests.tracking.test_association
+and tests.studies.test_association may share a basename). The folder inserted into sys.path is
+the checkout (the first folder above tests/ without an __init__.py; pyproject's
+`pythonpath = ["."]` puts it there too), never a folder inside tests/: tests/nuscenes/,
+tests/benchmarks/ and tests/studies/ are the packages tests.nuscenes, ... and do not shadow the
+devkit's `nuscenes` nor the checkout's `benchmarks` and `studies`.
+
+Fixtures: the real fixtures (scene-0916, CC BY-NC-SA 4.0, never copied into this repository) are
+found at $CFTRACK_NUSCENES_REAL (CAM_FRONT) and $CFTRACK_NUSCENES_REAL_6CAM (six cameras),
+defaulting to ../shared/fixtures/ beside the checkout (tests/helpers/worlds.py). The synthetic
+worlds (`synth_root`: CAM_FRONT, the default preset; `dense_root`: six cameras, the dense preset,
+over 100 evaluable objects in a sample) are written once per machine into .pytest_cache (shared
+between xdist workers through a file lock) and reused while the generator's source is unchanged.
 """
 
 from __future__ import annotations
@@ -17,35 +35,62 @@ import pathlib
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-REAL_DEFAULT = ROOT.parent / 'shared' / 'fixtures' / 'nuscenes_real'
+from tests.helpers import results
+from tests.helpers import worlds
 
-# The one synthetic world the tests share: small enough to write in seconds.
-SYNTH_KW = dict(scenes=4, samples_per_scene=6, cameras=('CAM_FRONT',), seed=0)
-CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
-            'CAM_FRONT_LEFT')
-# The crowded world that fills the buffers sized for sparser data (one mini_val scene).
-DENSE_KW = dict(scenes=2, samples_per_scene=4, cameras=CAMERAS6, seed=0, length_spread=0,
-                preset='dense')
+ROOT = worlds.ROOT
+
+
+def _dataroot(variable: str, default: pathlib.Path) -> pathlib.Path:
+  root = pathlib.Path(os.environ.get(variable, default))
+  if not (root / 'v1.0-mini' / 'sample.json').exists():
+    pytest.fail(f'real nuScenes fixture not found at {root} (set {variable})')
+  return root
+
+
+def _nuscenes(root: pathlib.Path):
+  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
+  return NuScenes('v1.0-mini', str(root), verbose=False)
 
 
 @pytest.fixture(scope='session')
 def real_root() -> pathlib.Path:
-  root = pathlib.Path(os.environ.get('CFTRACK_NUSCENES_REAL', REAL_DEFAULT))
-  if not (root / 'v1.0-mini' / 'sample.json').exists():
-    pytest.fail(f'real nuScenes fixture not found at {root} (set CFTRACK_NUSCENES_REAL)')
-  return root
+  return _dataroot('CFTRACK_NUSCENES_REAL', worlds.REAL_DEFAULT)
 
 
 @pytest.fixture(scope='session')
 def real_nusc(real_root):
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-  return NuScenes('v1.0-mini', str(real_root), verbose=False)
+  return _nuscenes(real_root)
+
+
+@pytest.fixture(scope='session')
+def real6_root() -> pathlib.Path:
+  """The real six-camera fixture (the same scene, all cameras)."""
+  return _dataroot('CFTRACK_NUSCENES_REAL_6CAM', worlds.REAL6_DEFAULT)
+
+
+@pytest.fixture(scope='session')
+def real6_nusc(real6_root):
+  return _nuscenes(real6_root)
+
+
+@pytest.fixture(scope='session')
+def real_val_tokens(real_nusc) -> list[str]:
+  """The sample tokens of the real fixture's mini_val split."""
+  from cftrack_jax.nuscenes import validate  # pylint: disable=g-import-not-at-top
+  return validate.split_sample_tokens(real_nusc, results.SPLIT)
+
+
+@pytest.fixture(scope='session')
+def real_val_gt(real_nusc, real_val_tokens) -> tuple[dict, dict]:
+  """(tracking, detection) results of mini_val that are its ground truth (read only)."""
+  return (results.gt_tracking(real_nusc, real_val_tokens),
+          results.gt_detection(real_nusc, real_val_tokens))
 
 
 def _synth_digest(kw: dict) -> str:
   h = hashlib.sha1(repr(sorted(kw.items())).encode())
-  for p in sorted((ROOT / 'cftrack_jax' / 'data').glob('synth*.py')):
+  for p in sorted((ROOT / 'cftrack_jax' / 'data' / 'synth').glob('*.py')):
     h.update(p.read_bytes())
   return h.hexdigest()[:12]
 
@@ -66,24 +111,24 @@ def _written(kw: dict) -> pathlib.Path:
 
 @pytest.fixture(scope='session')
 def synth_root() -> pathlib.Path:
-  return _written(SYNTH_KW)
+  return _written(worlds.SYNTH_KW)
 
 
 @pytest.fixture(scope='session')
 def dense_root() -> pathlib.Path:
-  return _written(DENSE_KW)
+  return _written(worlds.DENSE_KW)
 
 
 @pytest.fixture(scope='session')
 def synth_nusc(synth_root):
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-  return NuScenes('v1.0-mini', str(synth_root), verbose=False)
+  return _nuscenes(synth_root)
 
 
 @pytest.fixture(scope='session')
 def small_cfg_factory(synth_root, tmp_path_factory):
-  """cftrack_jax/configs/synthetic_small.py on the synthetic world, its cache converted once per session,
-  pre_hm disturbances off (deterministic targets): call it for a fresh config to modify."""
+  """cftrack_jax/configs/synthetic_small.py on the synthetic world, its cache converted once per
+  session, pre_hm disturbances off (deterministic targets): call it for a fresh config to
+  modify."""
   from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
   from cftrack_jax.data import convert  # pylint: disable=g-import-not-at-top
 

@@ -31,7 +31,7 @@ cross-camera merge). Each frame makes two decisions from these costs:
 
 As the temperature goes to 0 the plan becomes the optimal gated assignment. Where that agrees
 with the greedy matcher, the soft tracker's values, ids and outputs are the hard tracker's (at
-cfg.track.max_cost = u; `tests/test_soft_tracking.py`). The scan is differentiable end to end
+cfg.track.max_cost = u; `tests/tracking/test_soft.py`). The scan is differentiable end to end
 with respect to alpha, beta, delta, u, the temperature and the smoothing gains (`SoftWeights`),
 and to every detection value the cost reads (the network's tracking, depth and velocity heads).
 

@@ -348,7 +348,7 @@ def duplicate_pairs(location_g, dim, yaw_g, cls, camera, valid, rule: str = 'ray
     IOU_THRESHOLD). O(N^2 x 32) edge clips: ~0.7 s for N = 768 on 2 CPU cores (the others
     ~10 ms).
 
-  Measured (tests/test_world.py::test_merge_rules_on_real_duplicates) on scene-0916's 41
+  Measured (tests/tracking/test_world.py::test_merge_rules_on_real_duplicates) on scene-0916's 41
   samples: every annotation the devkit finds in a camera (BoxVisibility.ANY) is a detection of
   that camera, centre + N(0, 0.5^2 m^2) per axis and moved along its ray by a depth error
   N(0, 1.5^2 m^2), random score (seed 0; 3022 detections of 2406 objects (per sample), 616

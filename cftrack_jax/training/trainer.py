@@ -4,7 +4,7 @@
 
 The loop knows nothing about CFTrack: a model enters through a `Task`, a dataclass of pure
 functions and data factories (the CFTrack network, targets and losses are adapted to it in one
-place; tests/toy_task.py is a complete small example).
+place; tests/helpers/toy_task.py is a complete small example).
 
 The Task interface
 ------------------

@@ -31,8 +31,9 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data.nuscenes_reader import DataError
 from cftrack_jax.detections import file as file_detections
 from cftrack_jax.nuscenes import validate
+from tests.helpers import checkpoints
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 CAM = 'CAM_FRONT'
 
 
@@ -474,40 +475,27 @@ def test_track_refuses_a_repeated_sample_token_on_one_line(real_root, tmp_path, 
 @pytest.fixture(scope='module')
 def small_net():
   """(config, flattened variable shapes, random values: variances >= 0) of the 'conv' network
-  (tests/test_import_weights.py's layout helpers; nothing is compiled)."""
-  from flax import traverse_util  # pylint: disable=g-import-not-at-top
-
-  from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
-  cfg = tiw._small_config()  # pylint: disable=protected-access
-  shapes = traverse_util.flatten_dict(network.variable_shapes(cfg), sep='/')
-  rng = np.random.default_rng(0)
-  values = {k: rng.standard_normal(s.shape).astype(np.float32) for k, s in shapes.items()}
-  values.update({k: np.abs(v) for k, v in values.items() if k.endswith('/var')})
-  return cfg, shapes, values
-
-
-def _zero_init(shapes) -> dict:
-  return {k: np.zeros(s.shape, s.dtype) for k, s in shapes.items()}
+  (tests/helpers/checkpoints.py; nothing is compiled)."""
+  return checkpoints.random_trees(('conv',))['conv']
 
 
 @pytest.mark.parametrize('case', ['foreign', 'empty', 'heads only'])
 def test_import_refuses_a_file_that_fills_little_of_the_network(small_net, case):
   from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cfg, shapes, values = small_net
   sd = {'foreign': {'encoder.layer1.weight': np.ones((4, 4), np.float32)}, 'empty': {},
-        'heads only': tiw.centerfusion_dict(values, drop=('base.', 'dla_up.', 'ida_up.'))}[case]
+        'heads only': checkpoints.centerfusion_dict(values, drop=('base.', 'dla_up.', 'ida_up.')),
+        }[case]
   why = {'foreign': "none of its 1 tensors matches an array of this network (e.g. "
                     "encoder.layer1.weight)",
          'empty': 'its state dict is empty', 'heads only': 'arrays from its'}[case]
   with pytest.raises(import_weights.WeightsError) as e:
-    import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth')
+    import_weights.convert(sd, cfg, fresh=checkpoints.zeros(shapes), source='x.pth')
   msg = str(e.value)
   assert msg.startswith('x.pth: fills ') and why in msg, msg
   assert f'less than the {import_weights.MIN_SHARE:.0%} required' in msg and \
       '--allow-partial' in msg
-  _, report = import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth',
+  _, report = import_weights.convert(sd, cfg, fresh=checkpoints.zeros(shapes), source='x.pth',
                                      allow_partial=True)
   assert len(report.new) == len(shapes) - len(report.loaded)
 
@@ -521,13 +509,13 @@ def test_import_refuses_a_file_that_fills_little_of_the_network(small_net, case)
 ])
 def test_import_refuses_non_finite_weights_and_negative_variances(small_net, key, bad, message):
   from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cfg, shapes, values = small_net
-  sd = tiw.centerfusion_dict(values)
+  sd = checkpoints.centerfusion_dict(values)
   sd[key] = sd[key].copy()
   sd[key].reshape(-1)[3] = bad
   with pytest.raises(import_weights.WeightsError, match=re.escape(f'x.pth: {message}')):
-    import_weights.convert(sd, cfg, fresh=_zero_init(shapes), source='x.pth', allow_partial=True)
+    import_weights.convert(sd, cfg, fresh=checkpoints.zeros(shapes), source='x.pth',
+                           allow_partial=True)
 
 
 def _import_argv(pth, out, *flags) -> list[str]:
@@ -537,10 +525,9 @@ def _import_argv(pth, out, *flags) -> list[str]:
 
 def test_cli_import_refuses_a_foreign_file_unless_allow_partial(tmp_path, capsys, monkeypatch):
   from cftrack_jax.interop import import_weights  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   pth = tmp_path / 'other.pth'
-  tiw.save_zip(pth, {'state_dict': tiw.torch_state_dict({'encoder.w': np.ones(3, np.float32)},
-                                                        keys='zip')})
+  checkpoints.save_zip(pth, {'state_dict': checkpoints.torch_state_dict(
+      {'encoder.w': np.ones(3, np.float32)}, keys='zip')})
   out = tmp_path / 'W'
   assert cli.main(_import_argv(pth, out)) == 2
   line = _one_error_line(capsys.readouterr().err, 'import')
@@ -573,14 +560,14 @@ def test_cli_import_checks_that_out_is_writable_before_the_work(tmp_path, capsys
 
 # ----------------------------------------------------------------------------- the reader
 def test_reader_fuzzed_files_fail_only_with_its_own_error(tmp_path):
-  """Cut and bit-flipped copies of test_import_weights' sample checkpoints (both formats), with
-  a fixed seed: each one loads or raises TorchFileError naming the file, nothing else (the
-  first reader let MemoryError, OverflowError, NotImplementedError, zlib.error ... through)."""
+  """Cut and bit-flipped copies of tests/helpers/checkpoints.py's sample checkpoints (both
+  formats), with a fixed seed: each one loads or raises TorchFileError naming the file, nothing
+  else (the first reader let MemoryError, OverflowError, NotImplementedError, zlib.error ...
+  through)."""
   from cftrack_jax.interop import torch_file  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   sources = {}
-  for fmt, saver in tiw.SAVERS.items():
-    saver(tmp_path / f'{fmt}.pth', tiw._sample_object(fmt))  # pylint: disable=protected-access
+  for fmt, saver in checkpoints.SAVERS.items():
+    saver(tmp_path / f'{fmt}.pth', checkpoints.sample_object(fmt))
     sources[fmt] = (tmp_path / f'{fmt}.pth').read_bytes()
   rng = np.random.default_rng(22)
   path = tmp_path / 'fuzzed.pth'
@@ -604,7 +591,6 @@ def test_reader_fuzzed_files_fail_only_with_its_own_error(tmp_path):
 
 def test_reader_refuses_a_view_larger_than_its_storage_before_allocating(tmp_path):
   from cftrack_jax.interop import torch_file  # pylint: disable=g-import-not-at-top
-  from tests import test_import_weights as tiw  # pylint: disable=g-import-not-at-top
   cases = {   # (shape, stride, offset) over a storage of 4 elements
       'huge': ((100000, 100000), (0, 0), 0,
                '10000000000 elements, more than its storage 0 holds (4)'),
@@ -612,10 +598,10 @@ def test_reader_refuses_a_view_larger_than_its_storage_before_allocating(tmp_pat
       'negative': ((2,), (-1,), 3, 'negative size, stride or offset'),
   }
   for name, (shape, stride, offset, why) in cases.items():
-    for fmt, saver in tiw.SAVERS.items():
+    for fmt, saver in checkpoints.SAVERS.items():
       path = tmp_path / f'{name}_{fmt}.pth'
-      storage = tiw.Storage(np.zeros(4, np.float32), '0')
-      saver(path, {'x': tiw.tensor(storage, offset, shape, stride)})
+      storage = checkpoints.Storage(np.zeros(4, np.float32), '0')
+      saver(path, {'x': checkpoints.tensor(storage, offset, shape, stride)})
       with pytest.raises(torch_file.TorchFileError, match=re.escape(why)) as e:
         torch_file.load(path)
       assert str(e.value).startswith(f'{path}: '), e.value

@@ -6,7 +6,7 @@ import pytest
 
 from cftrack_jax.core import config_util
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 CONFIGS = sorted(p for p in ROOT.glob('cftrack_jax/configs/*.py') if p.stem != '__init__')
 
 

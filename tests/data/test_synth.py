@@ -33,9 +33,9 @@ from cftrack_jax.data import synth
 from cftrack_jax.data.synth import radar as synth_radar
 from cftrack_jax.data.synth import render
 from cftrack_jax.data.synth import world as synth_world
-from tests.conftest import CAMERAS6
-from tests.conftest import ROOT
-from tests.conftest import SYNTH_KW
+from tests.helpers.worlds import CAMERAS6
+from tests.helpers.worlds import ROOT
+from tests.helpers.worlds import SYNTH_KW
 
 ALL_STATES = dict(invalid_states=list(range(18)), dynprop_states=list(range(8)),
                   ambig_states=list(range(5)))  # RadarPointCloud.from_file keeps every point

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import types as pytypes
 
 import numpy as np
 from nuscenes.eval.common.config import config_factory
@@ -43,7 +42,6 @@ from cftrack_jax.core import types
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import evaluate as ev_lib
 from cftrack_jax.evaluation import track as track_lib
-from cftrack_jax.nuscenes import export
 from cftrack_jax.nuscenes import validate
 from cftrack_jax.tracking import camera as camera_tracking
 from studies import association as ab
@@ -172,35 +170,6 @@ def test_exported_boxes_are_the_annotations(tracked, real_nusc):
       assert Quaternion.absolute_distance(q, qa) < 0.05
       n += 1
   assert n > 300
-
-
-def test_detection_export_and_the_500_cap():
-  t, m = 2, 600
-  rng = np.random.default_rng(0)
-  out = pytypes.SimpleNamespace(
-      id=np.tile(np.arange(m), (t, 1)), score=rng.uniform(0, 1, (t, m)),
-      cls=rng.integers(0, 10, (t, m)), location=rng.normal(0, 5, (t, m, 3)) + [0, 0, 20],
-      dim=np.ones((t, m, 3)), rot_y=rng.uniform(-3, 3, (t, m)), velocity=np.zeros((t, m, 3)),
-      attribute=rng.integers(-1, 8, (t, m)), valid=np.ones((t, m), bool))
-  out.valid[1] = False
-  seq = export.sequence_boxes(out, np.tile(np.eye(4), (t, 1, 1)), np.tile(np.eye(4), (t, 1, 1)),
-                              ['a', 'b'], kind='detection')
-  cut = {}
-  res = export.results_dict([seq], ['a', 'b', 'c'], kind='detection', cut=cut)
-  assert cut == {'a': m - 500}                                # counted, per sample
-  assert len(res['results']['a']) == 500 and res['results']['b'] == res['results']['c'] == []
-  scores = [b['detection_score'] for b in res['results']['a']]
-  assert scores == sorted(scores, reverse=True) and scores[-1] >= np.sort(out.score[0])[-500]
-  from nuscenes.eval.detection.data_classes import DetectionBox  # pylint: disable=g-import-not-at-top
-  for b in res['results']['a']:
-    DetectionBox.deserialize(b)                              # the devkit accepts every field
-    lo, hi = types.ATTRIBUTE_RANGE[b['detection_name']]
-    if lo == hi:
-      assert b['attribute_name'] == ''
-    else:
-      assert b['attribute_name'] in types.ATTRIBUTES[lo:hi]
-  with pytest.raises(export.ExportError, match='not in the split'):
-    export.results_dict([seq], ['a'], kind='detection')
 
 
 def test_scene_batches_key_their_own_noise(tracked):

@@ -35,9 +35,9 @@ from cftrack_jax.model import heads
 from cftrack_jax.model import inference
 from cftrack_jax.model import losses
 from cftrack_jax.model import network
-from tests.test_decode import OUTPUT_HW
-from tests.test_decode import real_boxes
-from tests.test_decode import TRANS_OUT
+from tests.helpers.annotations import OUTPUT_HW
+from tests.helpers.annotations import real_boxes
+from tests.helpers.annotations import TRANS_OUT
 
 K = 64
 ALL_HEADS = dict(heads.primary_head_channels(10), **heads.SECONDARY_HEAD_CHANNELS)

@@ -1,13 +1,16 @@
-"""Splits shaped like real nuScenes: scenes of different lengths, scene batches padded.
+"""`cftrack track` (cftrack_jax/evaluation/track.py) on splits shaped like real nuScenes: scenes of
+different lengths, scene batches padded.
 
 The shared synthetic world writes scenes of unequal length (synth.scene_lengths), and its
 mini_val holds two of them, as every official split does. Every sequence of a split is padded
 to the longest; a padding frame must report nothing, whatever produced its detections: here
 perturbed ground truth with false positives (`fp` > 0, which fire on any frame), tracked,
 exported and scored by the devkit. The network's case (an untrained network detects on a zero
-image) runs end to end in tests/test_demo.py, which also tracks its checkpoint on a second
-dataset without flags. Also here: a last scene batch padded with invalid scenes gives the same
-results as one batch, and the cache location is keyed by the dataset.
+image) runs end to end in tests/evaluation/test_demo.py, which also tracks its checkpoint on a
+second dataset without flags. Also here: a last scene batch padded with invalid scenes gives the
+same results as one batch, a checkpoint's cache is not reused for another dataset, a failed run
+leaves no output, and the capacity warnings. (The tracker's own tests: tests/tracking/; ground
+truth through it and the devkit: tests/e2e/test_gt_tracking.py.)
 """
 
 from __future__ import annotations
@@ -18,9 +21,6 @@ import ml_collections
 import pytest
 
 from cftrack_jax.configs import synthetic_small
-from cftrack_jax.data import cache
-from cftrack_jax.data import convert
-from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import track as track_lib
@@ -109,30 +109,6 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
 
 
 # ----------------------------------------------------------------------------- the cache
-def test_default_cache_location_is_keyed_by_the_dataset(tmp_path):
-  cfg = synthetic_small.get_config()
-  cfg.cache_dir = ''
-  keys = set()
-  for root, version, sweeps in (('a', 'v1.0-mini', 3), ('b', 'v1.0-mini', 3),
-                                ('a', 'v1.0-trainval', 3), ('a', 'v1.0-mini', 1)):
-    cfg.dataroot, cfg.version, cfg.data.radar_sweeps = str(tmp_path / root), version, sweeps
-    keys.add(cache.cache_dir(cfg))
-  assert len(keys) == 4
-  cfg.cache_dir = str(tmp_path / 'mine')
-  assert cache.cache_dir(cfg) == tmp_path / 'mine'   # an explicit folder is used as given
-
-
-def test_cache_of_another_dataset_is_refused(synth_root, real_root, tmp_path):
-  cfg = synthetic_small.get_config()
-  out = tmp_path / 'cache'
-  convert.convert(str(synth_root), 'v1.0-mini', out, ('CAM_FRONT',), cfg.data, progress=False,
-                  scene_names=['scene-0103'])
-  before = sorted(p.name for p in out.rglob('*'))
-  with pytest.raises(nuscenes_reader.DataError, match='dataroot'):
-    convert.convert(str(real_root), 'v1.0-mini', out, ('CAM_FRONT',), cfg.data, progress=False)
-  assert sorted(p.name for p in out.rglob('*')) == before   # nothing written or removed
-
-
 def test_checkpoint_cache_is_not_reused_for_another_dataset(tmp_path):
   work = tmp_path / 'train'
   work.mkdir()
@@ -154,3 +130,16 @@ def test_failed_track_leaves_no_output(synth_root, gt_cache, tmp_path):
   with pytest.raises(ValueError):
     track_lib.track(cfg, tmp_path / 'out', detections='gt', noise='center_px=-1', split=SPLIT)
   assert not (tmp_path / 'out').exists()
+
+
+def test_capacity_warnings_name_the_scenes_and_the_key():
+  lost = {'scene-1': dict.fromkeys(track_lib.CAPACITIES, 0),
+          'scene-2': dict.fromkeys(track_lib.CAPACITIES, 0)}
+  assert not track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  lost['scene-1']['detections'], lost['scene-2']['detections'] = 4, 7
+  lost['scene-2']['radar_points'] = 12
+  lines = track_lib.capacity_warnings(lost, synthetic_small.get_config())
+  assert len(lines) == 2
+  assert lines[0].startswith('warning: 11 detections') and 'scene-1 (4), scene-2 (7)' in lines[0]
+  assert 'raise --config.decode.K (now 32)' in lines[0]
+  assert lines[1].startswith('warning: 12 radar points') and 'data.max_pc (now 256)' in lines[1]

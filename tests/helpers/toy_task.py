@@ -7,9 +7,10 @@ index), and host h of H reads examples [b B + h B / H, b B + (h + 1) B / H) of g
 the global batches are the same however many hosts split them. The iterator's whole state is the
 index of the next batch, exactly the get_state / set_state contract of grain's iterators.
 
-Also a config file (get_config: cftrack_jax/configs/synthetic_small.py plus a `toy` group) and a command line
-entry for subprocess runs:
-  python -m tests.toy_task --config tests/toy_task.py --workdir W [--config.key=value ...]
+Also a config file (get_config: cftrack_jax/configs/synthetic_small.py plus a `toy` group) and a
+command line entry for subprocess runs:
+  python -m tests.helpers.toy_task --config tests/helpers/toy_task.py --workdir W \
+    [--config.key=value ...]
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ from cftrack_jax.configs import synthetic_small
 from cftrack_jax.training import trainer
 
 IMAGE = (8, 8, 3)
+# The TrainState fields the tests compare between runs (checkpoint.read_arrays).
+STATE_FIELDS = ('params', 'batch_stats', 'opt_state', 'step', 'rng', 'skipped')
 
 
 def get_config() -> ml_collections.ConfigDict:

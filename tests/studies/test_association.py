@@ -6,7 +6,8 @@ evaluates in the camera's view, by the devkit's own functions; a tiny study must
 and give a finite AMOTA for every reported variant; its tables must be the association variants
 of cftrack_jax/evaluation/ablation.py at the study config's weights; the selection rule, the run cache
 and the command line are checked by hand. That its scores are the devkit's own is
-tests/test_evaluate.py's (`evaluate_tracking` with a precomputed, restricted ground truth).
+tests/evaluation/test_evaluate.py's (`evaluate_tracking` with a precomputed, restricted ground
+truth).
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ gradients reach the weights and the heads, and `cftrack track` picks the learned
 from __future__ import annotations
 
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -237,10 +238,11 @@ def _per_frame_sharded_equals_unsharded():
 
 
 def test_per_frame_network_shards_over_the_batch():
-  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  root = str(pathlib.Path(__file__).resolve().parents[2])
   env = {**os.environ, 'XLA_FLAGS': '--xla_force_host_platform_device_count=2',
          'PYTHONPATH': root}
-  code = ('from tests.test_association_loss import _per_frame_sharded_equals_unsharded as f; '
+  code = ('from tests.tracking.test_association_loss import '
+          '_per_frame_sharded_equals_unsharded as f; '
           'f(); print("ok")')
   done = subprocess.run([sys.executable, '-c', code], cwd=root, env=env, capture_output=True,
                         text=True, timeout=300, check=False)

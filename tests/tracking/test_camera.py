@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import types as pytypes
-
 from hypothesis import given
 from hypothesis import settings
 from hypothesis import strategies as st
@@ -16,49 +14,15 @@ from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 from cftrack_jax.detections import gt
 from cftrack_jax.tracking import camera as camera_tracking
+from tests.helpers.camera_cases import CALIB
+from tests.helpers.camera_cases import CFG
+from tests.helpers.camera_cases import HW
+from tests.helpers.camera_cases import M
+from tests.helpers.camera_cases import scene_of
+from tests.helpers.camera_cases import T
 
-T, O, M, HW = 8, 8, 12, (32, 64)
-CALIB = np.array([[800.0, 0, 800, 0], [0, 800, 450, 0], [0, 0, 1, 0]], np.float32)
-CFG = camera_tracking.TrackConfig.from_config({}, num_slots=M, max_age=1, new_thresh=0.3,
-                                       track_thresh=0.1)
 NOISY = gt.Noise.create(center_px=3.0, depth_m=0.5, velocity_mps=0.3, drop=0.2, fp=2,
                                    seed=1, num_fp_slots=4)
-
-
-def synthetic_records(seed, n_frames=T, n_obj=O):
-  """Objects moving in 3D in front of a static camera, as SampleRecord-like objects."""
-  rng = np.random.default_rng(seed)
-  loc0 = np.stack([rng.uniform(-15, 15, n_obj), rng.uniform(0, 2, n_obj),
-                   rng.uniform(10, 40, n_obj)], 1)
-  vel = np.stack([rng.normal(0, 2, n_obj), np.zeros(n_obj), rng.normal(0, 2, n_obj)], 1)
-  dim = np.tile([1.5, 1.8, 4.5], (n_obj, 1))
-  cls = rng.integers(0, 3, n_obj)
-  born = rng.integers(0, n_frames // 2, n_obj)
-  life = rng.integers(2, n_frames + 1, n_obj)
-  records = []
-  for f in range(n_frames):
-    loc = loc0 + vel * 0.5 * f
-    alive = (f >= born) & (f < born + life)
-    center = geometry.project_to_image(loc[:, None], CALIB.astype(np.float64))[:, 0]
-    half = 800.0 * np.array([2.2, 0.8]) / loc[:, 2:3]
-    bbox = np.concatenate([center - half, center + half], 1)
-    boxes = types.Boxes(
-        bbox=bbox.astype(np.float32), center=center.astype(np.float32),
-        location=loc.astype(np.float32), depth=loc[:, 2].astype(np.float32),
-        dim=dim.astype(np.float32), rot_y=np.zeros(n_obj, np.float32),
-        alpha=np.zeros(n_obj, np.float32), velocity=vel.astype(np.float32),
-        velocity_mask=np.ones(n_obj, bool), cls=cls.astype(np.int32),
-        attribute=np.full(n_obj, -1, np.int32), track_id=np.arange(n_obj, dtype=np.int32),
-        mask=alive)
-    records.append(pytypes.SimpleNamespace(
-        boxes=boxes, calib=CALIB, cam_to_ego=np.eye(4), ego_to_global=np.eye(4),
-        timestamp=int(f * 500_000), image_size=(1600, 900), sample_token=f'{seed}-{f}'))
-  return records
-
-
-def scene_of(seed, num_frames=T, n_frames=T, id_base=0):
-  return gt.gt_scene(synthetic_records(seed, n_frames), HW, num_frames=num_frames,
-                                id_base=id_base, index_base=seed * 1000)
 
 
 def tree_equal(a, b):
@@ -246,30 +210,6 @@ def test_bad_config_is_refused():
     gt.Noise.parse('center=3')
 
 
-_detect = jax.jit(gt.detect)
-
-
-def test_gt_detections_noise_semantics():
-  scene = scene_of(11)
-  frame, extra = jax.tree.map(lambda x: x[3], (scene.frames, scene.extra))
-  b, prev = extra.boxes, extra.pre_boxes
-  clean = _detect(gt.Noise.create(num_fp_slots=4), frame, None, None, extra)
-  valid = np.asarray(clean.valid)
-  assert valid.sum() == b.mask.sum()
-  tid = b.track_id
-  for k in np.nonzero(valid)[0]:
-    i = int(np.nonzero(np.isclose(b.center, clean.center[k]).all(1) & b.mask)[0][0])
-    np.testing.assert_allclose(clean.location[k], b.location[i], rtol=1e-6)
-    j = np.nonzero((prev.track_id == tid[i]) & prev.mask)[0]
-    want = prev.center[j[0]] - b.center[i] if len(j) else np.full(2, gt.NEW_SHIFT)
-    np.testing.assert_allclose(clean.tracking[k], want, rtol=1e-5, atol=1e-3)
-  assert np.all(np.diff(np.asarray(clean.score)[valid]) <= 0)         # descending scores
-  gone = _detect(gt.Noise.create(drop=1.0, fp=4.0, num_fp_slots=4), frame, None,
-                 None, extra)
-  assert int(np.asarray(gone.valid).sum()) == 4                       # only the false boxes
-  assert np.all(np.asarray(gone.score)[np.asarray(gone.valid)] < 0.9)
-
-
 # ----------------------------------------------------------------------------- a full pool
 def _dets(centers_scores, k=5, wh=40.0):
   """Detections of class 0 at the given (centre, score)s, in descending score order."""
@@ -323,20 +263,6 @@ def test_a_pool_with_room_evicts_nothing():
   assert not np.asarray(big.valid)[:, M:].any()
 
 
-def test_noise_false_boxes_get_the_slots_they_need():
-  assert gt.Noise.parse('fp=1').num_fp_slots == gt.MIN_FP_SLOTS
-  assert gt.Noise.parse('fp=500').num_fp_slots == 1000
-  scene = scene_of(11)
-  frame, extra = jax.tree.map(lambda x: x[3], (scene.frames, scene.extra))
-  many = _detect(gt.Noise.parse('fp=40,drop=1'), frame, None, None, extra)
-  assert 20 < int(np.asarray(many.valid).sum()) < 60          # ~Binomial(80, 1/2), not 8
-  with pytest.raises(ValueError, match='do not fit 8'):
-    gt.Noise.create(fp=9.0, num_fp_slots=8)
-  for bad in ('center_px=nan', 'depth_m=inf', 'fp=nan', 'seed=nan', 'seed=1.5'):
-    with pytest.raises(ValueError, match=bad.split('=')[0]):
-      gt.Noise.parse(bad)
-
-
 def _overflowing(noise, frame, pre_hm, pre_image, extra):
   """gt.detect, saying that 3 more detections did not fit its K slots."""
   return gt.detect(noise, frame, pre_hm, pre_image, extra), jnp.int32(3)
@@ -349,18 +275,3 @@ def test_a_detectors_overflow_is_counted_on_every_real_frame():
   # The rest is the plain detector's camera_tracking.
   _, plain = camera_tracking.track_scene_jit(gt.detect, NOISY, padded, CFG)
   assert tree_equal(out.replace(lost=plain.lost), plain)
-
-
-def test_capacity_warnings_name_the_scenes_and_the_key():
-  from cftrack_jax.configs import synthetic_small  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.evaluation import track as track_lib  # pylint: disable=g-import-not-at-top
-  lost = {'scene-1': dict.fromkeys(track_lib.CAPACITIES, 0),
-          'scene-2': dict.fromkeys(track_lib.CAPACITIES, 0)}
-  assert not track_lib.capacity_warnings(lost, synthetic_small.get_config())
-  lost['scene-1']['detections'], lost['scene-2']['detections'] = 4, 7
-  lost['scene-2']['radar_points'] = 12
-  lines = track_lib.capacity_warnings(lost, synthetic_small.get_config())
-  assert len(lines) == 2
-  assert lines[0].startswith('warning: 11 detections') and 'scene-1 (4), scene-2 (7)' in lines[0]
-  assert 'raise --config.decode.K (now 32)' in lines[0]
-  assert lines[1].startswith('warning: 12 radar points') and 'data.max_pc (now 256)' in lines[1]

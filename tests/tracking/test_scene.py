@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -27,63 +25,18 @@ import pytest
 from benchmarks import track as bench_track
 from cftrack_jax.configs import synthetic_small
 from cftrack_jax.core import geometry
-from cftrack_jax.core import types
 from cftrack_jax.data import synth
 from cftrack_jax.detections import file
-from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import track as track_lib
 from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import defaults as tracker_defaults
 from cftrack_jax.tracking import scene as scene_tracking
 from cftrack_jax.tracking import world
-from tests.conftest import CAMERAS6
-
-FULL_WH = (1600, 900)
-INPUT_HW = (64, 112)
-K = 8
-CALIB = np.array([[1266.0, 0, 800, 0], [0, 1266.0, 450, 0], [0, 0, 1, 0]], np.float32)
-
-
-def _frames(cam_to_ego, t: int, ego_x=None) -> types.Frame:
-  """T blank frames of one camera, 2 Hz; the ego drives along x by ego_x[f] (default still)."""
-  frames = []
-  for f in range(t):
-    ego = np.eye(4, dtype=np.float32)
-    ego[0, 3] = 0.0 if ego_x is None else ego_x[f]
-    frames.append(gt_detections.blank_frame(CALIB, cam_to_ego, ego, 0.5 * f, FULL_WH, INPUT_HW))
-  return jax.tree.map(lambda *a: np.stack(a), *frames)
-
-
-def _detections(frames: types.Frame, location_g, cls, score, velocity_g=None
-                ) -> types.Detections:
-  """Detections [T,K] of one camera of objects at global centres location_g [T,N,3]: centre,
-  box and depth as world.project_boxes gives them, true displacement, velocity velocity_g
-  [T,N,3] (default 0); objects not visible in the camera are not detected."""
-  t, n = location_g.shape[:2]
-  to_global = world.cam_to_global(frames.cam_to_ego, frames.ego_to_global)
-  dim = np.tile(np.array([1.5, 1.8, 4.5], np.float32), (t, n, 1))
-  yaw = np.zeros((t, n), np.float32)
-  velocity_g = np.zeros_like(location_g) if velocity_g is None else velocity_g
-  loc, rot_y, vel = world.world_to_camera(location_g, yaw, velocity_g, to_global[:, None])
-  proj = world.project_boxes(loc, dim, rot_y, CALIB, FULL_WH)
-  out = {name: np.zeros((t, K) + shape, dtype) for name, shape, dtype in (
-      ('score', (), np.float32), ('cls', (), np.int32), ('center', (2,), np.float32),
-      ('bbox', (4,), np.float32), ('tracking', (2,), np.float32), ('depth', (), np.float32),
-      ('dim', (3,), np.float32), ('rot_y', (), np.float32), ('velocity', (3,), np.float32),
-      ('attribute', (), np.int32), ('location', (3,), np.float32), ('valid', (), bool))}
-  for f in range(t):
-    slots = [i for i in np.argsort(-score) if proj.visible[f, i]]
-    for k, i in enumerate(slots):
-      prev = proj.center[max(f - 1, 0), i]
-      for name, value in (('score', score[i]), ('cls', cls[i]), ('center', proj.center[f, i]),
-                          ('bbox', proj.bbox[f, i]), ('tracking', prev - proj.center[f, i]),
-                          ('depth', proj.depth[f, i]), ('dim', dim[f, i]),
-                          ('rot_y', rot_y[f, i]), ('location', loc[f, i]), ('valid', True),
-                          ('velocity', vel[f, i]),
-                          ('attribute', -1)):
-        out[name][f, k] = value
-  return types.Detections(**out)
+from tests.helpers.scene_cases import camera_detections
+from tests.helpers.scene_cases import camera_frames
+from tests.helpers.scene_cases import two_cameras
+from tests.helpers.worlds import CAMERAS6
 
 
 @pytest.fixture(scope='module')
@@ -100,8 +53,8 @@ def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
   # Ego axes = global axes (identity pose): a front camera looks along global x.
   location_g = (start[None] + np.arange(t)[:, None, None] * step[None])[..., [1, 0, 2]]
   cam = bench_track.level_camera_to_ego(0.0)
-  frames = _frames(cam, t)
-  dets = _detections(frames, location_g.astype(np.float32), rng.integers(0, 2, n),
+  frames = camera_frames(cam, t)
+  dets = camera_detections(frames, location_g.astype(np.float32), rng.integers(0, 2, n),
                      rng.uniform(0.4, 1.0, n))
   assert dets.valid.sum() > 3 * t
   scene = camera_tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0))
@@ -121,18 +74,6 @@ def test_one_camera_no_ego_motion_agrees_with_camera_mode(track_cfg):
       np.testing.assert_allclose(by_id[i], loc, atol=1e-3)
 
 
-def _two_cameras(location_g, t, ego_x=None, yaws=(0.0, -60.0), velocity_g=None):
-  """Scene [C=2,T] of a front camera and one turned right, objects at location_g [T,N,3]."""
-  cams = []
-  for yaw in yaws:
-    frames = _frames(bench_track.level_camera_to_ego(yaw), t, ego_x)
-    n = location_g.shape[1]
-    dets = _detections(frames, location_g, np.zeros(n, np.int32), np.linspace(0.9, 0.8, n),
-                       velocity_g)
-    cams.append(camera_tracking.Scene(frames=frames, extra=dets, id_base=np.int32(0)))
-  return jax.tree.map(lambda *a: np.stack(a), *cams)
-
-
 def _run_full(scene, track_cfg):
   """scene_tracking.track_scene of recorded detections (the paper config's merge rule)."""
   track = functools.partial(scene_tracking.track_scene, file.replay, merge_rule='ray')
@@ -148,7 +89,7 @@ def test_object_driving_into_the_next_camera_keeps_its_id(track_cfg):
   # From straight ahead (bearing 0) to 60 degrees right at 15 m: through both views.
   bearing = np.deg2rad(np.linspace(0, -60, t))
   loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)[:, None]
-  scene = _two_cameras(loc.astype(np.float32), t)
+  scene = two_cameras(loc.astype(np.float32), t)
   seen = np.asarray(scene.extra.valid.any(-1))                          # [C,T]
   assert seen[0, 0] and not seen[0, -1] and seen[1, -1] and not seen[1, 0]
   out = _run(scene, track_cfg)
@@ -161,7 +102,7 @@ def test_parked_object_passed_by_the_ego_keeps_its_id(track_cfg):
   t = 8
   ego_x = np.arange(t, dtype=np.float32) * 4.0                          # 8 m/s
   loc = np.tile(np.array([16.0, -8.0, 0.75], np.float32), (t, 1, 1))    # parked, front right
-  scene = _two_cameras(loc, t, ego_x=ego_x)
+  scene = two_cameras(loc, t, ego_x=ego_x)
   seen = np.asarray(scene.extra.valid.any(-1))
   assert seen[0].any() and seen[1].any()
   out = _run(scene, track_cfg)
@@ -178,7 +119,7 @@ def test_object_crossing_a_gap_between_cameras_keeps_its_id(track_cfg):
   bearing = np.deg2rad(np.linspace(0, -90, t))
   loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)
   vel = np.gradient(loc, 0.5, axis=0)
-  scene = _two_cameras(loc[:, None].astype(np.float32), t, yaws=(0.0, -90.0),
+  scene = two_cameras(loc[:, None].astype(np.float32), t, yaws=(0.0, -90.0),
                        velocity_g=vel[:, None].astype(np.float32))
   seen = np.asarray(scene.extra.valid.any(-1)).any(0)
   assert seen[0] and seen[-1] and not seen.all()                         # a gap of unseen samples
@@ -200,7 +141,7 @@ def test_next_cameras_pre_hm_holds_a_track_it_never_detected(track_cfg):
   t = 8
   bearing = np.deg2rad(np.linspace(0, -60, t))
   loc = np.stack([15 * np.cos(bearing), 15 * np.sin(bearing), np.full(t, 0.75)], -1)[:, None]
-  scene = _two_cameras(loc.astype(np.float32), t)
+  scene = two_cameras(loc.astype(np.float32), t)
   seen = np.asarray(scene.extra.valid.any(-1))                          # [C,T]
   s = int(np.argmax(seen[0] & seen[1]))                                 # first in the overlap
   assert seen[0, s] and seen[1, s] and not seen[1, :s].any()
@@ -236,7 +177,7 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
   t = 15
   loc = np.tile(np.array([15.0, 0.0, 0.75], np.float32), (t, 1, 1))
   vel = np.tile(np.array([0.0, 0.0, -0.6], np.float32), (t, 1, 1))
-  scene = _two_cameras(loc, t, yaws=(0.0,), velocity_g=vel)
+  scene = two_cameras(loc, t, yaws=(0.0,), velocity_g=vel)
   hidden = np.zeros(t, bool)
   hidden[3:13] = True
   scene = scene.replace(extra=scene.extra.replace(
@@ -248,10 +189,6 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
 
 
 # ----------------------------------------------------------------------------- six cameras
-REAL6_DEFAULT = pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures' / (
-    'nuscenes_real_6cam')
-
-
 def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
   against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
@@ -271,11 +208,8 @@ def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track
   return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
 
 
-def test_real_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
-  root = pathlib.Path(os.environ.get('CFTRACK_NUSCENES_REAL_6CAM', REAL6_DEFAULT))
-  if not (root / 'v1.0-mini' / 'sample.json').exists():
-    pytest.fail(f'six-camera fixture not found at {root} (set CFTRACK_NUSCENES_REAL_6CAM)')
-  m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
+def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factory):
+  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
   # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). Coasting in the ground plane
   # removed the 3 switches of two cars hidden 10 and 11 samples (their tracks had sunk 2.2 and
   # 3 m with the annotations' vertical velocity). The greedy matcher (detections in score
@@ -288,7 +222,8 @@ def test_real_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
   # (0.6 m from one seen by two cameras) that then takes that one's track (30 px against 0 px).
   assert m['amota'] > 0.99 and m['ids'] <= 6 and m['recall'] > 0.99
   # The optimal assignment resolves all of them: no id switch.
-  m = _gt_scene_mode(root, tmp_path_factory.mktemp('real6_h'), tmp_path_factory, 'hungarian')
+  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6_h'), tmp_path_factory,
+                     'hungarian')
   assert m['amota'] > 0.99 and m['ids'] == 0 and m['recall'] > 0.99
 
 
@@ -352,7 +287,7 @@ def test_smoothing_filters_a_parked_objects_location_and_velocity(track_cfg):
   jitter = np.where(np.arange(t) % 2 == 0, 1.0, -1.0)[:, None].astype(np.float32)
   loc = (np.array([16.0, 2.0, 0.75], np.float32) + jitter * [0.6, 0.2, 0.0])[:, None]
   vel = (jitter * [0.2, -0.1, 0.0]).astype(np.float32)[:, None]
-  scene = _two_cameras(loc, t, velocity_g=vel)
+  scene = two_cameras(loc, t, velocity_g=vel)
   assert np.asarray(scene.extra.valid[0, :, 0]).all()                  # front camera only
   assert not np.asarray(scene.extra.valid[1]).any()
   x, v, want = loc[0, 0], vel[0, 0], [loc[0, 0]]

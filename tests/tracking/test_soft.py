@@ -7,8 +7,7 @@
 * The clip loss's targets on a hand-built frame: the most recent follower of an instance, the
   dustbin for false boxes and for gated pairs, the deaths of unclaimed tracks.
 * The dustbin gate (cfg.track.max_cost) of every hard matcher; inf changes nothing.
-* The study's fit on clips of a synthetic world lowers the loss and hands the hard tracker
-  its weights.
+(The study's fit on clips: tests/studies/test_clip_association.py.)
 """
 
 from __future__ import annotations
@@ -18,7 +17,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from cftrack_jax.detections import file
 from cftrack_jax.detections import gt
@@ -27,10 +25,8 @@ from cftrack_jax.tracking import camera as camera_tracking
 from cftrack_jax.tracking import scene as scene_tracking
 from cftrack_jax.tracking import soft as soft_tracking
 from cftrack_jax.tracking import world
-from studies import association as association_study
-from studies import clip_association
-from tests import test_scene_tracking as scene_cases
-from tests import test_tracking as camera_cases
+from tests.helpers import camera_cases
+from tests.helpers import scene_cases
 
 NOISE = gt.Noise.create(center_px=1.0, depth_m=0.2, velocity_mps=0.1, drop=0.2, fp=1,
                                    seed=2, num_fp_slots=4)
@@ -51,7 +47,7 @@ _track_clips = jax.jit(soft_tracking.track_clips,
 
 @functools.lru_cache(maxsize=None)
 def _camera_case(noisy: bool = False):
-  """Perturbed ground truth of test_tracking's scene: (Scene, Detections [T,K], inst [T,K]);
+  """Perturbed ground truth of camera_cases' scene: (Scene, Detections [T,K], inst [T,K]);
   light noise, or the association study's (noisy)."""
   noise = STUDY_NOISE if noisy else NOISE
   scene = camera_cases.scene_of(3)
@@ -105,7 +101,7 @@ def _two_camera_case():
   parked = np.tile([22.0, 4.0, 0.75], (t, 1))
   loc = np.stack([moving, parked], 1).astype(np.float32)                   # [T,N=2,3]
   vel = np.gradient(loc, 0.5, axis=0).astype(np.float32)
-  scene = scene_cases._two_cameras(loc, t, velocity_g=vel)  # pylint: disable=protected-access
+  scene = scene_cases.two_cameras(loc, t, velocity_g=vel)
   dets = scene.extra
   # Instances: the helper fills each camera's slots with its visible objects by score, which
   # falls with the object index; object 0 is missed at sample 3.
@@ -269,22 +265,3 @@ def test_max_cost_gates_every_hard_matcher():
   sel = got >= 0
   assert (np.asarray(free.cost)[np.arange(len(got))[sel], got[sel]] <= cap).all()
   assert 0 < (want >= 0).sum() < matched.sum()
-
-
-@pytest.fixture(scope='module')
-def synth_train(synth_nusc):
-  return association_study.prepare('synthetic mini_train', synth_nusc, 'mini_train')
-
-
-def test_clip_fit_lowers_the_loss_and_drives_the_hard_tracker(synth_train):
-  noise = dict(center_px=8.0, depth_m=1.5, velocity_mps=0.5, drop=0.1, fp=1.0)
-  cfg = camera_tracking.TrackConfig.from_config({}, num_slots=32)
-  data = clip_association.labelled(synth_train, noise, (100,), 'camera', 3)
-  fit = clip_association.fit(data, cfg, 'camera', clip_frames=4, steps=40, lr=0.1)
-  assert fit['loss_last'] < 0.8 * fit['loss_first']
-  assert all(np.isfinite(fit[k]) and fit[k] > 0 for k in ('alpha', 'beta', 'delta', 'max_cost'))
-  # Noise 8 px per centre: the fit must leave alpha's start (1e-2) for a smaller weight.
-  assert fit['alpha'] < 8e-3
-  hard = cfg.replace(**{k: jnp.float32(fit[k]) for k in ('alpha', 'beta', 'delta', 'max_cost')})
-  m = association_study.scores(synth_train, hard, gt.Noise.create(seed=0, **noise))
-  assert m['amota'] > 0.2

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -25,26 +23,12 @@ from cftrack_jax.core import geometry
 from cftrack_jax.core import types
 from cftrack_jax.detections import file
 from cftrack_jax.tracking import world
+from tests.helpers.worlds import CAMERAS6
 
-REAL_6CAM_DEFAULT = (pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures'
-                     / 'nuscenes_real_6cam')
-CAMERAS = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
-           'CAM_FRONT_LEFT')
 IMAGE_WH = (1600.0, 900.0)
 SAMPLES = (0, 20, 40)       # the samples of the devkit comparisons
 NEARBY_M = 5.0              # distinct pairs whose true BEV centres are closer than this
 MAX_OBS = 128               # detection slots per sample in the merge measurement (max 95 used)
-
-
-# ----------------------------------------------------------------------------- fixture
-@pytest.fixture(scope='module')
-def nusc6():
-  root = pathlib.Path(os.environ.get('CFTRACK_NUSCENES_REAL_6CAM', REAL_6CAM_DEFAULT))
-  if not (root / 'v1.0-mini' / 'sample.json').exists():
-    pytest.fail(f'real 6-camera nuScenes fixture not found at {root} '
-                '(set CFTRACK_NUSCENES_REAL_6CAM)')
-  from nuscenes.nuscenes import NuScenes  # pylint: disable=g-import-not-at-top
-  return NuScenes('v1.0-mini', str(root), verbose=False)
 
 
 def _pose(rec) -> np.ndarray:
@@ -78,22 +62,22 @@ def _tilt(c2g) -> float:
 
 
 @pytest.fixture(scope='module')
-def annotations(nusc6):
+def annotations(real6_nusc):
   """Per (sample in SAMPLES, camera): global annotations and the devkit's view of them."""
   from nuscenes.utils.geometry_utils import view_points  # pylint: disable=g-import-not-at-top
   out = []
   for si in SAMPLES:
-    sample = nusc6.sample[si]
-    boxes = [nusc6.get_box(t) for t in sample['anns']]
-    for cam in CAMERAS:
-      _, cs, pose, calib, c2g = _camera(nusc6, sample, cam)
+    sample = real6_nusc.sample[si]
+    boxes = [real6_nusc.get_box(t) for t in sample['anns']]
+    for cam in CAMERAS6:
+      _, cs, pose, calib, c2g = _camera(real6_nusc, sample, cam)
       rec = dict(cam=cam, calib=calib, c2g=c2g, loc_g=[], yaw_g=[], dim=[], center=[],
                  depth=[], corners_uv=[], corners_z=[], vel_g=[])
       for b in boxes:
         rec['loc_g'].append(np.array(b.center))
         rec['yaw_g'].append(b.orientation.yaw_pitch_roll[0])
         rec['dim'].append([b.wlh[2], b.wlh[0], b.wlh[1]])
-        v = nusc6.box_velocity(b.token)
+        v = real6_nusc.box_velocity(b.token)
         rec['vel_g'].append(np.nan_to_num(v))
         bc = _to_camera_devkit(b.copy(), cs, pose)
         rec['center'].append(view_points(bc.center[:, None], calib[:, :3], normalize=True)[:2, 0])
@@ -140,7 +124,7 @@ def test_heading_is_camera_boxes_to_global_yaw(annotations):
   np.testing.assert_allclose(geometry.wrap_angle(yaw_g - ypr), 0, atol=1e-9)
 
 
-def test_world_to_camera_matches_devkit_and_data_layer(annotations, nusc6):
+def test_world_to_camera_matches_devkit_and_data_layer(annotations, real6_nusc):
   for rec in annotations:
     loc, rot_y, vel = world.world_to_camera(rec['loc_g'], rec['yaw_g'], rec['vel_g'], rec['c2g'])
     np.testing.assert_allclose(loc[:, 2], rec['depth'], atol=1e-9)
@@ -501,10 +485,10 @@ def scene_observations(nusc, seed: int = 0, center_m: float = 0.5, depth_m: floa
              yaw=np.zeros((s_n, MAX_OBS)), cls=np.zeros((s_n, MAX_OBS), np.int32),
              score=np.zeros((s_n, MAX_OBS)), cam=np.zeros((s_n, MAX_OBS), np.int32),
              valid=np.zeros((s_n, MAX_OBS), bool), inst=np.full((s_n, MAX_OBS), -1),
-             true=np.zeros((s_n, MAX_OBS, 3)), c2g=np.zeros((s_n, len(CAMERAS), 4, 4)))
+             true=np.zeros((s_n, MAX_OBS, 3)), c2g=np.zeros((s_n, len(CAMERAS6), 4, 4)))
   for si, sample in enumerate(nusc.sample):
     insts, i = {}, 0
-    for ci, cam in enumerate(CAMERAS):
+    for ci, cam in enumerate(CAMERAS6):
       _, _, _, _, c2g = _camera(nusc, sample, cam)
       out['c2g'][si, ci] = c2g
       _, boxes, _ = nusc.get_sample_data(sample['data'][cam], box_vis_level=BoxVisibility.ANY)
@@ -572,9 +556,9 @@ def merge_stats(obs, rule: str, threshold=None) -> dict:
               nearby_objects=len(near_lost), nearby_objects_lost=float(np.mean(near_lost)))
 
 
-def test_merge_rules_on_real_duplicates(nusc6):
+def test_merge_rules_on_real_duplicates(real6_nusc):
   """The numbers quoted in world.duplicate_pairs' docstring (seed 0)."""
-  obs = scene_observations(nusc6)
+  obs = scene_observations(real6_nusc)
   assert obs['valid'].sum(1).max() < MAX_OBS
   stats = {rule: merge_stats(obs, rule) for rule in ('ray', 'center', 'bev_iou')}
   wide = merge_stats(obs, 'center', 5.0)

@@ -1,5 +1,6 @@
-"""The training application on the toy task (tests/toy_task.py): resume, data parallel, warm
-start, non-finite guard, config overrides, report files.
+"""The training application (cftrack_jax/training/trainer.py) on the toy task
+(tests/helpers/toy_task.py): resume, data parallel, warm start, non-finite guard, config
+overrides, report files.
 
 Two subprocesses (a run killed with SIGKILL, and a run on 2 host-platform devices) start in the
 module fixture and run while the in-process baseline trains.
@@ -25,12 +26,12 @@ from cftrack_jax.training import checkpoint
 from cftrack_jax.training import metrics
 from cftrack_jax.training import sharding
 from cftrack_jax.training import trainer
-from tests import toy_task
+from tests.helpers import toy_task
+from tests.helpers.toy_task import STATE_FIELDS
 
 # One xdist worker runs this module (`--dist loadgroup`), so the shared runs start once.
 pytestmark = pytest.mark.xdist_group('train')
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-STATE_FIELDS = ('params', 'batch_stats', 'opt_state', 'step', 'rng', 'skipped')
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _config(*overrides: str):
@@ -38,8 +39,9 @@ def _config(*overrides: str):
 
 
 def _command(workdir, *overrides: str) -> list[str]:
-  return [sys.executable, '-m', 'tests.toy_task', '--config', 'tests/toy_task.py',
-          '--workdir', str(workdir), *[f'--config.{o}' for o in overrides]]
+  return [sys.executable, '-m', 'tests.helpers.toy_task', '--config',
+          'tests/helpers/toy_task.py', '--workdir', str(workdir),
+          *[f'--config.{o}' for o in overrides]]
 
 
 def _popen(argv, log: pathlib.Path, **env):
@@ -67,17 +69,17 @@ KILL_ARGS = ('toy.delay=0.15',)
 
 
 @pytest.fixture(scope='module')
-def runs(tmp_path_factory):
-  """Starts the killed and the 2-device subprocesses, then trains the baseline in-process."""
+def runs(tmp_path_factory, request):
+  """Starts the killed and the 2-device subprocesses, then trains the baseline in-process (the
+  shared toy_baseline, unless test_trainer_multihost.py's fixture trained it first)."""
   tmp = tmp_path_factory.mktemp('train')
   procs = {
       'two_dev': _popen(_command(tmp / 'two_dev'), tmp / 'two_dev.log',
                         XLA_FLAGS='--xla_force_host_platform_device_count=2'),
       'killed': _popen(_command(tmp / 'killed', *KILL_ARGS), tmp / 'killed.log'),
   }
-  cfg = _config()
-  final = trainer.train(cfg, tmp / 'base', toy_task.make_task(cfg))
-  yield dict(tmp=tmp, procs=procs, base=tmp / 'base', final=final, cfg=cfg)
+  base, final, cfg = request.getfixturevalue('toy_baseline')
+  yield dict(tmp=tmp, procs=procs, base=base, final=final, cfg=cfg)
   for p in procs.values():
     if p.poll() is None:
       p.kill()
@@ -220,7 +222,7 @@ def test_config_overrides_parse_by_type():
   assert cfg.train.lr_steps == (40, 55.5) and cfg.data.cameras == ('CAM_BACK', 'CAM_FRONT')
   assert cfg.init_from == 'runs/x'
   args = config_util.parse_train_argv(
-      ['--config', 'tests/toy_task.py', '--workdir=W', '--config.seed', '5',
+      ['--config', 'tests/helpers/toy_task.py', '--workdir=W', '--config.seed', '5',
        '--config.train.keep=1', '--num_processes', '1'])
   assert args.config.seed == 5 and args.config.train.keep == 1 and args.workdir == 'W'
   assert args.num_processes == 1 and args.coordinator is None
@@ -243,13 +245,13 @@ def test_bad_overrides_are_rejected(override, message):
 
 def test_bad_command_lines_are_rejected(tmp_path):
   with pytest.raises(config_util.ConfigError, match='--workdir is required'):
-    config_util.parse_train_argv(['--config', 'tests/toy_task.py'])
+    config_util.parse_train_argv(['--config', 'tests/helpers/toy_task.py'])
   with pytest.raises(config_util.ConfigError, match="unknown argument '--wokdir=W'"):
-    config_util.parse_train_argv(['--config', 'tests/toy_task.py', '--wokdir=W'])
+    config_util.parse_train_argv(['--config', 'tests/helpers/toy_task.py', '--wokdir=W'])
   with pytest.raises(config_util.ConfigError, match='does not exist'):
     config_util.load_config(tmp_path / 'missing.py')
   # main() turns them into a message and exit status 2.
-  assert trainer.main(['--config', 'tests/toy_task.py', '--workdir', str(tmp_path),
+  assert trainer.main(['--config', 'tests/helpers/toy_task.py', '--workdir', str(tmp_path),
                        '--config.bogus=1'], toy_task.make_task) == 2
 
 

@@ -1,11 +1,11 @@
 """Multi-host data parallelism for real: two processes under `jax.distributed` (CPU, gloo).
 
-Two `python -m tests.toy_task` processes, one device each, coordinate through a local port as two
-hosts of one job (the `--coordinator / --num_processes / --process_id` flags of `cftrack train`).
-Each host reads only its half of every global batch (tests/toy_task.py splits the same global
-batches over any number of hosts), `sharding.shard_batch` assembles the global arrays, orbax
-writes one checkpoint for the job, and only host 0 writes the logs. The result must equal the
-same training run in one process.
+Two `python -m tests.helpers.toy_task` processes, one device each, coordinate through a local port
+as two hosts of one job (the `--coordinator / --num_processes / --process_id` flags of `cftrack
+train`). Each host reads only its half of every global batch (tests/helpers/toy_task.py splits the
+same global batches over any number of hosts), `sharding.shard_batch` assembles the global
+arrays, orbax writes one checkpoint for the job, and only host 0 writes the logs. The result must
+equal the same training run in one process.
 """
 
 from __future__ import annotations
@@ -20,15 +20,12 @@ import sys
 import numpy as np
 import pytest
 
-from cftrack_jax.core import config_util
 from cftrack_jax.training import checkpoint
 from cftrack_jax.training import metrics
-from cftrack_jax.training import trainer
-from tests import toy_task
+from tests.helpers.toy_task import STATE_FIELDS
 
 pytestmark = pytest.mark.xdist_group('train')  # the worker that has the toy task compiled
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-STATE_FIELDS = ('params', 'batch_stats', 'opt_state', 'step', 'rng', 'skipped')
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _free_port() -> int:
@@ -45,9 +42,10 @@ def _start_job(work: pathlib.Path, *overrides: str) -> list:
   procs = []
   for host in range(2):
     log = work.parent / f'{work.name}-host{host}.log'
-    argv = [sys.executable, '-m', 'tests.toy_task', '--config', 'tests/toy_task.py',
-            '--workdir', str(work), '--coordinator', address, '--num_processes', '2',
-            '--process_id', str(host), *[f'--config.{o}' for o in overrides]]
+    argv = [sys.executable, '-m', 'tests.helpers.toy_task', '--config',
+            'tests/helpers/toy_task.py', '--workdir', str(work), '--coordinator', address,
+            '--num_processes', '2', '--process_id', str(host),
+            *[f'--config.{o}' for o in overrides]]
     with open(log, 'w') as f:
       procs.append((subprocess.Popen(argv, cwd=ROOT, env=env, stdout=f,
                                      stderr=subprocess.STDOUT), log))
@@ -70,17 +68,17 @@ def _wait_job(procs, timeout: float = 240) -> tuple[list[int | None], list[str]]
 
 
 @pytest.fixture(scope='module')
-def two_hosts(tmp_path_factory):
+def two_hosts(tmp_path_factory, request):
   """Starts two 2-host jobs (a whole run, and one that stops on a time limit), trains the
-  one-process baseline meanwhile, then waits for the jobs."""
+  one-process baseline meanwhile (the shared toy_baseline, unless test_trainer.py's fixture
+  trained it first), then waits for the jobs."""
   tmp = tmp_path_factory.mktemp('multihost')
   jobs = {'full': _start_job(tmp / 'two_hosts'),
           'timed': _start_job(tmp / 'timed', 'train.max_minutes=0.0001', 'toy.delay=0.05',
                               'toy.uneven_val=true')}
-  cfg = config_util.apply_overrides(toy_task.get_config(), [])
-  trainer.train(cfg, tmp / 'one', toy_task.make_task(cfg))
+  one, _, cfg = request.getfixturevalue('toy_baseline')
   done = {name: _wait_job(procs) for name, procs in jobs.items()}
-  yield dict(work=tmp / 'two_hosts', one=tmp / 'one', timed=tmp / 'timed', cfg=cfg,
+  yield dict(work=tmp / 'two_hosts', one=one, timed=tmp / 'timed', cfg=cfg,
              codes=done['full'][0], logs=done['full'][1], timed_codes=done['timed'][0],
              timed_logs=done['timed'][1])
 
