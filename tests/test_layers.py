@@ -42,8 +42,9 @@ PEERS = {
     ('cftrack_jax.evaluation.demo', 'viz'): 'the demo ends with pictures of its tracks',
 }
 CHECKOUT = ('benchmarks', 'studies')   # above the package, run from a checkout
-# The one dynamic import: (module, function).
-DYNAMIC = {('cftrack_jax.cli', 'checkout_module')}
+# The dynamic imports: (module, function): the command line's, of its own subcommands'
+# modules (cftrack_jax/cli/<command>.py) and of the checkout's benchmarks/ and studies/.
+DYNAMIC = {('cftrack_jax.cli', 'checkout_module'), ('cftrack_jax.cli', 'command_module')}
 
 LEVEL = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 
