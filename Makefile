@@ -22,8 +22,9 @@ env: .venv/.synced
 demo: env
 	.venv/bin/cftrack demo
 
+# --durations=20: the 20 slowest tests at the end (CI runs this target: .ci/run).
 test: env
-	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not torch" tests
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not torch" --durations=20 tests
 
 test-all: env
 	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not torch" tests

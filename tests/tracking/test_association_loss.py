@@ -142,10 +142,11 @@ def test_clip_batches_train_through_the_soft_tracker(small_cfg_factory):
                                 np.asarray(batch.boxes.track_id)[:, :-1])
   task = cftrack_task.make_task(cfg)
   params, stats = task.init(jax.random.PRNGKey(0), None)
-  grad_fn = jax.jit(jax.grad(lambda p: task.loss_fn(p, stats, batch, jax.random.PRNGKey(1))[0]))
-  terms, _ = jax.jit(lambda p: task.loss_fn(p, stats, batch, jax.random.PRNGKey(1))[1])(params)
+  # One compilation for the terms and the gradients (the train step's own value_and_grad).
+  loss_and_grad = jax.jit(jax.value_and_grad(
+      lambda p: task.loss_fn(p, stats, batch, jax.random.PRNGKey(1)), has_aux=True))
+  (_, (terms, _)), grads = loss_and_grad(params)
   assert np.isfinite(float(terms['association'])) and float(terms['association']) > 0
-  grads = grad_fn(params)
   g = np.asarray(grads[association_loss.PARAMS_KEY]['log_weights'])
   assert np.isfinite(g).all() and np.abs(g[:2]).max() > 0
   head = [np.abs(np.asarray(x)).max() for path, x in

@@ -191,12 +191,19 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
 
 
 # ----------------------------------------------------------------------------- six cameras
+@functools.lru_cache(maxsize=None)
+def _scene_cache(root: str, tmp_path_factory) -> str:
+  """One converted six-camera cache per dataset root, shared by the runs on it (the conversion
+  follows the reader settings, never the tracker's)."""
+  return str(tmp_path_factory.mktemp('cache6'))
+
+
 def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
   against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
-  cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
+  cfg.cache_dir = _scene_cache(str(root), tmp_path_factory)
   cfg.data.cameras = CAMERAS6
   cfg.track.mode = 'scene'
   cfg.track.merge = 'center'   # exact duplicates (no noise): the class-aware centre distance
@@ -229,7 +236,12 @@ def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factor
   assert m['amota'] > 0.99 and m['ids'] == 0 and m['recall'] > 0.99
 
 
+@pytest.mark.slow
 def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
+  """The default world over six cameras (slow: it writes its own world; the same path, noise-free
+  ground truth in scene mode scored by the devkit on a six-camera synthetic world, runs by default
+  in test_the_paper_pool_holds_a_dense_360_degree_scene, and on the real fixture in
+  test_real_six_cameras_ground_truth_in_scene_mode)."""
   root = synth.write_dataset(tmp_path_factory.mktemp('synth6'), scenes=4, samples_per_scene=6,
                              cameras=CAMERAS6)
   m = _gt_scene_mode(root, tmp_path_factory.mktemp('synth6_out'), tmp_path_factory)
