@@ -18,9 +18,9 @@ import pathlib
 import tempfile
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-CONFIGS = {'paper': ROOT / 'configs' / 'paper_nuscenes.py',
-           'small': ROOT / 'configs' / 'synthetic_small.py'}
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CONFIGS = {'paper': ROOT / 'cftrack_jax' / 'configs' / 'paper_nuscenes.py',
+           'small': ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'}
 
 
 def default_dataroot() -> pathlib.Path:

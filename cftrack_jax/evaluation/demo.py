@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import shutil
 import time
 
 from flax import traverse_util
@@ -48,6 +47,7 @@ from cftrack_jax.interop import import_weights
 from cftrack_jax.training import cftrack_task
 from cftrack_jax.training import checkpoint as ckpt_lib
 from cftrack_jax.training import metrics as metrics_lib
+from cftrack_jax.training import run_folder
 from cftrack_jax.training import trainer
 
 SYNTH_SCENES = 10
@@ -121,23 +121,10 @@ def export_reference(run_dir: str | pathlib.Path, curve: dict, command: str, com
 
 def reference_run_folder(out: pathlib.Path, cfg, variables: dict, steps: int) -> pathlib.Path:
   """The reference variables as a run folder (config.json, checkpoints/STEPS) that track and
-  eval read as a training run's; written once (the folder is renamed into place when complete,
-  and then reused)."""
+  eval read as a training run's (training/run_folder.py); written once, then reused."""
   if out.is_dir():
     return out
-  tmp = out.parent / f'.{out.name}.writing'
-  shutil.rmtree(tmp, ignore_errors=True)
-  tmp.mkdir(parents=True)
-  config_util.write_config(cfg, tmp)
-  ckpt = ckpt_lib.Checkpointer(tmp, cfg.train.keep, cfg.train.best_metric, async_save=False)
-  try:
-    ckpt.save(import_weights.train_state(variables, cfg), None, steps)
-    ckpt.wait()
-  finally:
-    ckpt.close()
-  shutil.rmtree(out, ignore_errors=True)
-  tmp.replace(out)
-  return out
+  return run_folder.write(out, cfg, run_folder.state_from_variables(variables, cfg), steps)
 
 
 def preset_suffix(preset: str) -> str:

@@ -40,7 +40,7 @@ TrainState (imported params / batch_stats, a fresh Adam state, the trainer's rng
 W/checkpoints/0 through training.checkpoint.Checkpointer, and W/import.json (the source file, its
 epoch and sha256, the report). The file's epoch is recorded, not turned into a step: a step here
 is one update at this config's batch size, and the optimizer state is not imported. W appears
-only once complete (written beside it as .W.importing-<pid>, then renamed).
+only once complete (written beside it as .W.writing-<pid>, then renamed: training/run_folder.py).
 """
 
 from __future__ import annotations
@@ -52,16 +52,13 @@ import json
 import os
 import pathlib
 import re
-import shutil
 import tempfile
 from typing import Any, Callable
 
 from flax import traverse_util
-import jax
 import numpy as np
 
 from cftrack_jax.core import errors
-from cftrack_jax.core import interrupts
 from cftrack_jax.interop import torch_file
 from cftrack_jax.model import heads as heads_lib
 
@@ -446,22 +443,6 @@ def sha256(path: pathlib.Path) -> str:
   return h.hexdigest()
 
 
-def train_state(variables: dict, config):
-  """The TrainState `cftrack train` starts from (cftrack_jax/training/trainer.py create_train_state), holding
-  `variables`: a fresh Adam state, step 0, the trainer's rng of config.seed; with
-  config.loss.association > 0 the learned association weights at their init, as the task adds."""
-  from cftrack_jax.training import cftrack_task  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.training import state as state_lib  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.training import trainer  # pylint: disable=g-import-not-at-top
-  params = cftrack_task.with_association_params(config, dict(variables['params']))
-  tx = state_lib.make_optimizer(config.train.optimizer,
-                                state_lib.make_schedule(float(config.learning_rate), ()))
-  _, train_rng = trainer.run_rngs(config.seed)
-  # One compile for the Adam state, not one small one per parameter shape.
-  create = jax.jit(lambda p, b, r: state_lib.TrainState.create(p, b, tx, r))
-  return create(params, variables['batch_stats'], train_rng)
-
-
 def _check_out(out: pathlib.Path) -> None:
   if out.exists() and not out.is_dir():
     raise WeightsError(f'--out {out}: a file, not a folder')
@@ -506,43 +487,16 @@ def import_checkpoint(pth_path: str | os.PathLike, config, out_dir: str | os.Pat
     raise WeightsError(f'{src}: {e}') from None
   variables, report = convert(sd, config, source=src.name, allow_partial=allow_partial)
   report.epoch = epoch_of(obj)
-  state = train_state(variables, config)
+  from cftrack_jax.training import run_folder  # pylint: disable=g-import-not-at-top
+  state = run_folder.state_from_variables(variables, config)
   if 'association' in state.params and 'association' not in variables['params']:
     report.new.append('params/association/log_weights')
-
-  out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.parent / f'.{out.name}.importing-{os.getpid()}'
-  shutil.rmtree(tmp, ignore_errors=True)
-  with interrupts.discard_on_interrupt(tmp):   # a hard exit on Ctrl-C skips the except below
-    _write_run_folder(tmp, out, src, config, state, report)
+  record = {'source': str(src), 'source_name': src.name, 'epoch': report.epoch,
+            'sha256': sha256(src), 'step': 0, **report.to_json()}
+  run_folder.write(out, config, state, 0,
+                   files={'import.json': json.dumps(record, indent=1) + '\n'},
+                   before_rename=_check_out)   # nobody filled it meanwhile
   return report
-
-
-def _write_run_folder(tmp: pathlib.Path, out: pathlib.Path, src: pathlib.Path, config, state,
-                      report: ImportReport) -> None:
-  """Writes the run folder into `tmp`, then renames it to `out` (removed on any failure)."""
-  from cftrack_jax.core import config_util  # pylint: disable=g-import-not-at-top
-  from cftrack_jax.training import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
-  try:
-    tmp.mkdir()
-    config_util.write_config(config, tmp)
-    ckpt = ckpt_lib.Checkpointer(tmp, config.train.keep, config.train.best_metric,
-                                 async_save=False)
-    try:
-      ckpt.save(state, None, 0)
-      ckpt.wait()
-    finally:
-      ckpt.close()
-    record = {'source': str(src), 'source_name': src.name, 'epoch': report.epoch,
-              'sha256': sha256(src), 'step': 0, **report.to_json()}
-    (tmp / 'import.json').write_text(json.dumps(record, indent=1) + '\n')
-    _check_out(out)    # nobody filled it meanwhile
-    if out.is_dir():
-      out.rmdir()
-    os.replace(tmp, out)
-  except BaseException:
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ import pytest
 
 from cftrack_jax import cli
 from cftrack_jax.interop import import_weights
+from cftrack_jax.training import run_folder
 from tests.helpers import checkpoints
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -243,7 +244,7 @@ def test_cli_import_end_to_end(tmp_path, trees, capsys):
   assert step == 0 and set(arrays) == set(flat)
 
   cfg = ml_collections.ConfigDict(config)   # resuming W: the trainer's TrainState structure
-  target = import_weights.train_state(jax.tree.map(np.zeros_like, variables), cfg)
+  target = run_folder.state_from_variables(jax.tree.map(np.zeros_like, variables), cfg)
   ckpt = checkpoint.Checkpointer(out, 3, 'loss', async_save=False)
   try:
     restored = ckpt.restore_latest(target)
