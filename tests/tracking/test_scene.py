@@ -191,19 +191,12 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
 
 
 # ----------------------------------------------------------------------------- six cameras
-@functools.lru_cache(maxsize=None)
-def _scene_cache(root: str, tmp_path_factory) -> str:
-  """One converted six-camera cache per dataset root, shared by the runs on it (the conversion
-  follows the reader settings, never the tracker's)."""
-  return str(tmp_path_factory.mktemp('cache6'))
-
-
 def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
   against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
-  cfg.cache_dir = _scene_cache(str(root), tmp_path_factory)
+  cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
   cfg.data.cameras = CAMERAS6
   cfg.track.mode = 'scene'
   cfg.track.merge = 'center'   # exact duplicates (no noise): the class-aware centre distance

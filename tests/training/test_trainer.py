@@ -213,7 +213,7 @@ def test_bad_batch_is_a_clear_error(tmp_path):
     trainer.train(cfg, tmp_path, toy_task.make_task(cfg))
   # The one DataError (core/errors.py, the dataset readers' too) is bad input: main() prints it
   # with exit status 2; a run that stops on its own (NonFiniteError, a TrainError) gives 1.
-  argv = ['--config', 'tests/toy_task.py', '--workdir']
+  argv = ['--config', str(ROOT / 'tests' / 'helpers' / 'toy_task.py'), '--workdir']
   assert trainer.main([*argv, str(tmp_path / 'b'), '--config.toy.bad_step=2'],
                       toy_task.make_task) == 2
   assert trainer.main([*argv, str(tmp_path / 'n'), '--config.toy.nan_step=3',
