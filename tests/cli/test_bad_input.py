@@ -831,6 +831,6 @@ def test_bad_size_of_an_annotation_no_camera_sees_is_refused(broken_root, real_n
   assert code == 2
   assert f"sample_annotation.json: sample_annotation[{token!r}].size: {bad['size']!r}" in line
   assert not list((tmp_path / 'out').rglob('*.npz'))
-  readme = (ROOT / 'README.md').read_text()
+  readme = (ROOT / 'docs' / 'cli.md').read_text()   # the command line's bad-input list
   assert 'an annotation of a converted sample whose `size` is not three positive numbers' in \
       ' '.join(readme.split())
