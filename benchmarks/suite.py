@@ -41,7 +41,9 @@ _CONFIGS = ROOT / 'cftrack_jax' / 'configs'
 # without breaking the command.
 BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
     'data': ('benchmarks.data', 'bench_data', {},
-             {'batches': 2, 'configs': {'small': _CONFIGS / 'synthetic_small.py'}, 'quick': True}),
+             {'batches': 2, 'configs': {'small': _CONFIGS / 'synthetic_small.py'},
+              'worker_cameras': ('CAM_FRONT', 'CAM_BACK'), 'worker_config': 'small',
+              'quick': True}),
     'model': ('benchmarks.model', 'bench_model', {},
               {'configs': ('synthetic_small',), 'small_reps': 2, 'quick': True}),
     'track': ('benchmarks.track', 'bench_track', {},

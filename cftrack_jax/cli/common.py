@@ -10,6 +10,18 @@ def csv(text: str) -> tuple[str, ...]:
   return tuple(t for t in text.split(',') if t)
 
 
+def shard(text: str) -> tuple[int, int]:
+  """'I/N' -> (I, N) with 0 <= I < N: host I of N (the I-th of every N scenes)."""
+  try:
+    i, n = (int(x) for x in text.split('/'))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f'expected I/N (host I of N, 0 <= I < N), got {text!r}'
+                                     ) from None
+  if not 0 <= i < n:
+    raise argparse.ArgumentTypeError(f'expected I/N with 0 <= I < N, got {text!r}')
+  return i, n
+
+
 def add_data_flags(p: argparse.ArgumentParser, split: str = 'mini_val') -> None:
   """--dataroot, --version and --split of a command that reads one split of a dataset."""
   p.add_argument('--dataroot', required=True)

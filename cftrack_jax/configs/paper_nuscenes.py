@@ -40,6 +40,7 @@ def get_config() -> ml_collections.ConfigDict:
   d.pillar_dims = (1.5, 0.2, 0.2)    # h, w, l (m); CenterFusion hard-codes this
   d.max_frame_dist = 3               # previous frame drawn from |df| < 3
   d.num_workers = 4
+  d.convert_workers = 0              # processes converting on demand (0: one per CPU core)
   # Augmentation (CenterFusion's radar recipe; CenterTrack's pre-frame disturbance).
   d.aug = a = ml_collections.ConfigDict()
   a.flip = 0.5

@@ -23,6 +23,7 @@ def get_config():
   d.max_objs = 32
   d.max_pc = 256
   d.num_workers = 0
+  d.convert_workers = 1
 
   m = c.model
   m.levels = (1, 1, 1, 1, 1, 1)

@@ -36,8 +36,9 @@ def cache_dir(config) -> pathlib.Path:
 
 
 def ensure_cache(config, progress: bool = True) -> pathlib.Path:
-  """Converts config.dataroot / config.version for config.data.cameras into cache_dir(config)."""
+  """Converts config.dataroot / config.version for config.data.cameras into cache_dir(config),
+  in config.data.convert_workers processes (`cftrack convert --workers`)."""
   out = cache_dir(config)
   convert.convert(config.dataroot, config.version, out, tuple(config.data.cameras), config.data,
-                  progress=progress)
+                  progress=progress, workers=config.data.get('convert_workers', 1))
   return out

@@ -7,9 +7,21 @@ Layout (one small file per (sample, camera), never one giant JSON):
   CACHE/<scene>/<camera>/index.json              the sequence, written after all its samples
 
 Each .npz is written to a temporary name and `os.replace`d into place, so a killed run loses only
-the sample in flight, and a second run skips every finished file. The index of a sequence is the
+the samples in flight, and a second run skips every finished file (a sequence whose index is
+written costs a directory scan, its files are not read). The index of a sequence is the
 pipeline's proof that the sequence is complete. meta.json records CACHE_FORMAT, the layout of the
 files: a cache of another format is refused by the readers and converted afresh by `convert`.
+The files are deterministic (the .npz members carry a fixed zip timestamp): the same dataset and
+settings give the same bytes, whichever run, worker or host wrote them.
+
+Parallel conversion. `workers` processes convert whole sequences, forked from the process that
+read the devkit tables, so the tables are read once and shared (copy-on-write), not once per
+worker. In a process where JAX already runs (`train` and `track` convert on demand) a fork would
+copy JAX's threads, so the conversion moves into one fresh process that reads the tables and
+forks the workers. `shard=(I, N)` converts every N-th scene from the I-th (in table order): N
+hosts writing into one shared folder, in any order, make the cache that one run makes, byte for
+byte. Each sequence has one writer (its scene's shard), and meta.json's content is the same
+from every shard (written atomically; temporary names carry the host and process id).
 
 Format history:
   1  the first layout. Each sample's `meta` member holds the reader's `stats`, among them what
@@ -19,16 +31,22 @@ Format history:
   2  adds the boxes' `num_pts` (lidar + radar points of each annotation).
 
   cftrack convert --dataroot D --version v1.0-mini --out CACHE --cameras CAM_FRONT \
-      --config cftrack_jax/configs/synthetic_small.py
+      --config synthetic_small [--workers N] [--shard I/N]
 """
 
 from __future__ import annotations
 
+import collections
+from concurrent import futures
 import dataclasses
 import json
+import multiprocessing
 import os
 import pathlib
+import socket
+import sys
 import time
+import zipfile
 from typing import Sequence
 
 import numpy as np
@@ -127,15 +145,31 @@ def from_arrays(arrays: dict) -> dict:
   return out
 
 
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # the members' timestamp: the same bytes from every run
+
+
+def write_npz(f, arrays: dict) -> None:
+  """np.savez's layout (uncompressed zip of NAME.npy members), with a fixed member timestamp."""
+  with zipfile.ZipFile(f, 'w', zipfile.ZIP_STORED, allowZip64=True) as zf:
+    for name, value in arrays.items():
+      with zf.open(zipfile.ZipInfo(f'{name}.npy', _ZIP_TIME), 'w', force_zip64=True) as member:
+        np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
+def _tmp_name(path: pathlib.Path) -> pathlib.Path:
+  """A temporary name beside `path`, unique across the hosts writing into one shared folder."""
+  return path.with_name(f'{path.name}.tmp{socket.gethostname()}-{os.getpid()}')
+
+
 def save_atomic(path: pathlib.Path, arrays: dict) -> None:
-  tmp = path.with_name(f'{path.name}.tmp{os.getpid()}')
+  tmp = _tmp_name(path)
   with open(tmp, 'wb') as f:
-    np.savez(f, **arrays)
+    write_npz(f, arrays)
   os.replace(tmp, path)
 
 
 def write_json_atomic(path: pathlib.Path, obj) -> None:
-  tmp = path.with_name(f'{path.name}.tmp{os.getpid()}')
+  tmp = _tmp_name(path)
   tmp.write_text(json.dumps(obj, indent=1))
   os.replace(tmp, path)
 
@@ -172,12 +206,19 @@ def read_index(cache: str | os.PathLike) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- conversion
-def _remove_cache_files(out: pathlib.Path) -> int:
-  """Deletes a cache's own files (meta, indexes, samples; nothing else); returns the count."""
+def _remove_cache_files(out: pathlib.Path, before: float) -> int:
+  """Deletes a cache's own files (meta, indexes, samples; nothing else) last written before the
+  time `before` (not what another shard has just written in the new format); returns the count."""
   files = [out / META] + list(out.glob(f'*/*/{INDEX}')) + list(out.glob('*/*/[0-9]*_*.npz'))
+  removed = 0
   for f in files:
-    f.unlink(missing_ok=True)
-  return len(files)
+    try:
+      if f.stat().st_mtime < before:
+        f.unlink()
+        removed += 1
+    except FileNotFoundError:   # another shard removed it first
+      pass
+  return removed
 
 
 def _check_meta(out: pathlib.Path, dataroot, version: str,
@@ -191,7 +232,7 @@ def _check_meta(out: pathlib.Path, dataroot, version: str,
   path = out / META
   removed = 0
   if path.exists() and json.loads(path.read_text()).get('format') != CACHE_FORMAT:
-    removed = _remove_cache_files(out)
+    removed = _remove_cache_files(out, before=time.time())
   if path.exists():
     old = json.loads(path.read_text())
     recorded = 'dataroot' in old
@@ -208,21 +249,130 @@ def _check_meta(out: pathlib.Path, dataroot, version: str,
   return removed
 
 
+def shard_sequences(seqs: Sequence[nuscenes_reader.SequenceInfo], shard: tuple[int, int]
+                    ) -> list[nuscenes_reader.SequenceInfo]:
+  """The sequences of every shard[1]-th scene from the shard[0]-th, scenes in table order."""
+  i, n = shard
+  if not 0 <= i < n:
+    raise ValueError(f'shard: expected (I, N) with 0 <= I < N, got {shard}')
+  scenes = list(dict.fromkeys(s.scene_name for s in seqs))
+  mine = set(scenes[i::n])
+  return [s for s in seqs if s.scene_name in mine]
+
+
+def _complete(folder: pathlib.Path, names: Sequence[str]) -> bool:
+  """Whether the sequence's index lists exactly `names` and each of them is on disk."""
+  index = folder / INDEX
+  if not index.exists():
+    return False
+  try:
+    listed = [f['file'] for f in json.loads(index.read_text())['frames']]
+  except (ValueError, KeyError, TypeError):
+    return False
+  return listed == list(names) and all((folder / n).exists() for n in names)
+
+
+def convert_sequence(reader: nuscenes_reader.Reader, out: pathlib.Path,
+                     seq: nuscenes_reader.SequenceInfo) -> dict:
+  """Writes the missing samples of one sequence, then its index; returns its counts
+  (samples_written, samples_skipped and the reader's counts of the samples written)."""
+  folder = out / seq.scene_name / seq.camera
+  folder.mkdir(parents=True, exist_ok=True)
+  names = [sample_file(seq, i) for i in range(len(seq.sample_tokens))]
+  stats = collections.Counter()
+  if _complete(folder, names):
+    stats['samples_skipped'] = len(names)
+    return dict(stats)
+  for stale in folder.glob('*.tmp*'):   # a killed run's sample in flight, not a live one's
+    if time.time() - stale.stat().st_mtime > STALE_TMP_S:
+      stale.unlink(missing_ok=True)
+  frames = []
+  for i, (token, name) in enumerate(zip(seq.sample_tokens, names)):
+    path = folder / name
+    if path.exists():
+      stats['samples_skipped'] += 1
+      timestamp = reader.timestamp(token, seq.camera)
+    else:
+      rec = reader.read(token, seq.camera, seq.scene_name, i)
+      image = read_image_bytes(rec.image_path, rec.image_size)
+      save_atomic(path, record_arrays(rec, image))
+      stats['samples_written'] += 1
+      stats.update(rec.stats)
+      timestamp = rec.timestamp
+    frames.append(dict(file=name, sample_token=token, timestamp=timestamp))
+  write_json_atomic(folder / INDEX, dict(scene_name=seq.scene_name, camera=seq.camera,
+                                         frames=frames))
+  return dict(stats)
+
+
+_FORKED = None   # (reader, out) of the parent, inherited by the forked workers
+
+
+def _forked_sequence(seq):
+  return len(seq.sample_tokens), convert_sequence(*_FORKED, seq)
+
+
+def _jax_running() -> bool:
+  """Whether this process has started JAX's backends (and its threads)."""
+  bridge = sys.modules.get('jax._src.xla_bridge')
+  return bridge is not None and bridge.backends_are_initialized()
+
+
+def _converted(reader, out, seqs, workers: int):
+  """(samples, counts) of each sequence as it finishes, in `workers` forked processes."""
+  global _FORKED
+  if workers <= 1:
+    for seq in seqs:
+      yield len(seq.sample_tokens), convert_sequence(reader, out, seq)
+    return
+  _FORKED = (reader, out)
+  ctx = multiprocessing.get_context('fork')
+  try:
+    # On an error (or Ctrl-C) the sequences not started are cancelled and the running ones
+    # end: what the workers finished is on disk, a killed one's sample in flight is a
+    # temporary file that a rerun ignores. A worker that dies raises BrokenProcessPool.
+    with futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+      jobs = [pool.submit(_forked_sequence, seq) for seq in seqs]
+      try:
+        for job in futures.as_completed(jobs):
+          yield job.result()
+      except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+  finally:
+    _FORKED = None
+
+
+def _in_fresh_process(*args, **kwargs) -> dict:
+  """convert(*args, **kwargs) in a new process (spawned: none of this process's threads)."""
+  ctx = multiprocessing.get_context('spawn')
+  with futures.ProcessPoolExecutor(1, mp_context=ctx) as pool:
+    return pool.submit(convert, *args, **kwargs).result()
+
+
 def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequence[str],
             data_cfg, scene_names: Sequence[str] | None = None, progress: bool = True,
-            nusc=None) -> dict:
+            nusc=None, workers: int = 1, shard: tuple[int, int] = (0, 1)) -> dict:
   """Converts (or finishes converting) a dataset into the cache at `out`.
 
   Args:
     dataroot, version: the nuScenes dataset; out: the cache folder; cameras: channels;
     data_cfg: cfg.data (radar_sweeps, max_pc_dist, max_pc, pc_z_offset, max_objs);
-    scene_names: restrict to these scenes; nusc: an already loaded NuScenes (optional).
+    scene_names: restrict to these scenes; nusc: an already loaded NuScenes (optional);
+    workers: processes converting sequences in parallel (0: one per CPU core);
+    shard: (I, N): convert only every N-th scene from the I-th (one host of N).
   Returns:
     stats: samples_written, samples_skipped, sequences, old_format_files_removed (a cache of
-    another CACHE_FORMAT is rebuilt), seconds, samples_per_s and the summed
+    another CACHE_FORMAT is rebuilt), workers, shard, seconds, samples_per_s and the summed
     reader counts (nan_radar, truncated_radar, occluded, truncated_boxes, missing_radars).
   """
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  workers = workers or os.cpu_count() or 1
+  if workers > 1 and _jax_running():
+    # Forking this process would copy JAX's threads: convert in a fresh one, which forks.
+    return _in_fresh_process(dataroot, version, str(out), tuple(cameras), data_cfg,
+                             scene_names=scene_names, progress=progress, workers=workers,
+                             shard=tuple(shard))
   if nusc is None:
     nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   t0 = time.perf_counter()   # the devkit's table loading is not counted
@@ -231,36 +381,18 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
   out = pathlib.Path(out)
   out.mkdir(parents=True, exist_ok=True)
   removed = _check_meta(out, dataroot, version, opts)
-  seqs = reader.sequences(cameras, scene_names)
-  stats = dict(samples_written=0, samples_skipped=0, sequences=len(seqs),
-               old_format_files_removed=removed)
+  seqs = shard_sequences(reader.sequences(cameras, scene_names), shard)
+  workers = max(1, min(workers, len(seqs)))
+  stats = collections.Counter()
   # Closed (also on an error) before anything else is printed.
   with tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample',
             disable=not progress, desc='convert') as bar:
-    for seq in seqs:
-      folder = out / seq.scene_name / seq.camera
-      folder.mkdir(parents=True, exist_ok=True)
-      for stale in folder.glob('*.tmp*'):   # a killed run's sample in flight, not a live one's
-        if time.time() - stale.stat().st_mtime > STALE_TMP_S:
-          stale.unlink(missing_ok=True)
-      frames = []
-      for i, token in enumerate(seq.sample_tokens):
-        path = folder / sample_file(seq, i)
-        if path.exists():
-          stats['samples_skipped'] += 1
-          timestamp = load_record(path)['timestamp']
-        else:
-          rec = reader.read(token, seq.camera, seq.scene_name, i)
-          image = read_image_bytes(rec.image_path, rec.image_size)
-          save_atomic(path, record_arrays(rec, image))
-          stats['samples_written'] += 1
-          for k, v in rec.stats.items():
-            stats[k] = stats.get(k, 0) + v
-          timestamp = rec.timestamp
-        frames.append(dict(file=path.name, sample_token=token, timestamp=timestamp))
-        bar.update(1)
-      write_json_atomic(folder / INDEX, dict(scene_name=seq.scene_name, camera=seq.camera,
-                                             frames=frames))
+    for samples, counts in _converted(reader, out, seqs, workers):
+      stats.update(counts)
+      bar.update(samples)
+  stats = {'samples_written': 0, 'samples_skipped': 0, **stats, 'sequences': len(seqs),
+           'old_format_files_removed': removed, 'workers': workers,
+           'shard': f'{shard[0]}/{shard[1]}'}
   stats['seconds'] = time.perf_counter() - t0
   stats['samples_per_s'] = stats['samples_written'] / max(stats['seconds'], 1e-9)
   return stats
@@ -270,6 +402,9 @@ def run(args) -> int:
   """`cftrack convert`: args.dataroot, args.version, args.out, args.cameras, args.config (None:
   DEFAULT_CONFIG). A DataError or ConfigError goes up to cli.main, which prints it."""
   cfg = load_config(args.config)
-  stats = convert(args.dataroot, args.version, args.out, tuple(args.cameras), cfg.data)
+  workers = getattr(args, 'workers', None)
+  stats = convert(args.dataroot, args.version, args.out, tuple(args.cameras), cfg.data,
+                  workers=cfg.data.convert_workers if workers is None else workers,
+                  shard=getattr(args, 'shard', None) or (0, 1))
   print(json.dumps(stats, indent=1))
   return 0

@@ -472,6 +472,11 @@ class Reader:
       self._scene_ids[scene_name] = scene_track_ids(self.nusc, scene_samples(self.nusc, scene))
     return self._scene_ids[scene_name]
 
+  def timestamp(self, sample_token: str, camera: str) -> int:
+    """The camera image's timestamp (us) of a sample (SampleRecord.timestamp, no file read)."""
+    sample = self.nusc.get('sample', sample_token)
+    return int(self.nusc.get('sample_data', sample['data'][camera])['timestamp'])
+
   def read_sequence(self, seq: SequenceInfo) -> Iterator[SampleRecord]:
     for i, token in enumerate(seq.sample_tokens):
       yield self.read(token, seq.camera, seq.scene_name, i)

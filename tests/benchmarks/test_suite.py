@@ -1,8 +1,8 @@
 """Smoke tests of `cftrack bench` (benchmarks/suite.py): the command, its JSON and its table.
 
 Only the cheapest benchmark runs here (`bench data --quick`, on the shared synthetic world via
-$CFTRACK_NUSCENES_REAL, which benchmarks/data.py honours); the heavy ones are run by hand for
-BENCHMARKS.md.
+$CFTRACK_NUSCENES_REAL and $CFTRACK_NUSCENES_REAL_6CAM, which benchmarks/data.py honours); the
+heavy ones are run by hand for BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ def data_quick(synth_root, tmp_path_factory):
   path = tmp_path_factory.mktemp('bench') / 'sub' / 'data.json'
   with pytest.MonkeyPatch.context() as mp:
     mp.setenv('CFTRACK_NUSCENES_REAL', str(synth_root))
+    mp.setenv('CFTRACK_NUSCENES_REAL_6CAM', str(synth_root))
     assert cli.main(['bench', 'data', '--quick', '--json', str(path)]) == 0
   return json.loads(path.read_text())
 
@@ -43,8 +44,10 @@ def test_data_quick_json_has_machine_and_figures(data_quick):
   assert fig['small_batch_size'] == 8 and (fig['small_input_w'], fig['small_input_h']) == (224, 128)
   assert not any(k.startswith('paper_') for k in fig)
   for key in ('small_convert_samples_per_s', 'small_pipeline_batches_per_s',
-              'small_host_ms_per_sample', 'bench_wall_s'):
+              'small_host_ms_per_sample', 'bench_wall_s', 'convert_workers_1_samples_per_s',
+              'convert_workers_2_samples_per_s', 'convert_workers_2_speedup'):
     assert fig[key] > 0, key
+  assert fig['convert_workers_1_speedup'] == 1.0 and fig['convert_workers_sequences'] == 4
   assert fig['small_convert_ms_per_sample'] == pytest.approx(1e3 / fig['small_convert_samples_per_s'])
 
 

@@ -336,3 +336,74 @@ def test_train_batches_count_what_was_cut(tiny, small_cfg_factory):
                                     shard_count=1)
   next(it)
   assert it.counts() == {'lost_radar_points': 0, 'lost_boxes': 0}
+
+
+# ----------------------------------------------------------------------------- workers and shards
+def _bytes(root: pathlib.Path) -> dict:
+  """Every cache file's bytes (temporary files of a killed run left out)."""
+  return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob('*')
+          if p.is_file() and '.tmp' not in p.name}
+
+
+def test_shards_in_any_order_make_the_one_run_cache_byte_for_byte(tmp_path, synth_root,
+                                                                    synth_nusc, cfg):
+  one = tmp_path / 'one'
+  stats = convert.convert(str(synth_root), 'v1.0-mini', one, (CAM,), cfg.data, progress=False,
+                          nusc=synth_nusc)
+  assert stats['sequences'] == 4 and stats['workers'] == 1
+  import jax  # pylint: disable=g-import-not-at-top
+  jax.devices()   # JAX runs here: the workers run in a fresh process, which forks them
+  shared = tmp_path / 'shared'
+  last = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data, progress=False,
+                         workers=2, shard=(2, 3))
+  assert (last['sequences'], last['workers'], last['shard']) == (1, 1, '2/3')
+  for shard in ((1, 3), (0, 3)):   # the hosts finish in any order
+    s = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data, progress=False,
+                        nusc=synth_nusc, shard=shard)
+    assert s['sequences'] == (2 if shard == (0, 3) else 1)
+  assert _bytes(shared) == _bytes(one)
+  assert len(convert.read_index(shared)) == 4
+  # A finished cache is a directory scan: no sample is read or loaded again.
+  again = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data,
+                          progress=False, nusc=synth_nusc)
+  assert again['samples_skipped'] == stats['samples_written'] and again['samples_written'] == 0
+
+
+def test_a_killed_parallel_conversion_resumes(tmp_path, real6_root, real6_nusc, cfg):
+  """SIGKILL of `cftrack convert --workers 2` and its workers mid-way; the rerun finishes the
+  cache that one uninterrupted run writes."""
+  import signal  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  import time  # pylint: disable=g-import-not-at-top
+  cams = ('CAM_FRONT', 'CAM_BACK')
+  killed = tmp_path / 'killed'
+  argv = [sys.executable, '-m', 'cftrack_jax.cli', 'convert', '--dataroot', str(real6_root),
+          '--out', str(killed), '--cameras', ','.join(cams), '--workers', '2']
+  proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                          start_new_session=True)
+  deadline = time.time() + 120
+  while len(list(killed.glob('*/*/*.npz'))) < 8 and proc.poll() is None:
+    assert time.time() < deadline
+    time.sleep(0.02)
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  written = len(list(killed.glob('*/*/*.npz')))
+  assert 8 <= written < 82 and len(list(killed.glob(f'*/*/{convert.INDEX}'))) < 2
+  stats = convert.convert(str(real6_root), 'v1.0-mini', killed, cams, cfg.data, progress=False,
+                          nusc=real6_nusc, workers=2)
+  assert stats['samples_skipped'] == written and stats['samples_written'] == 82 - written
+  one = tmp_path / 'one'
+  convert.convert(str(real6_root), 'v1.0-mini', one, cams, cfg.data, progress=False,
+                  nusc=real6_nusc)
+  assert _bytes(killed) == _bytes(one)
+
+
+def test_shard_flag_names_a_bad_value(capsys):
+  from cftrack_jax import cli  # pylint: disable=g-import-not-at-top
+  for bad in ('3/2', '1', 'a/b'):
+    with pytest.raises(SystemExit) as e:
+      cli.main(['convert', '--dataroot', 'x', '--out', 'y', '--shard', bad])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert '--shard: expected I/N' in err and repr(bad) in err
