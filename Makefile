@@ -8,7 +8,7 @@ export UV_PYTHON_DOWNLOADS := never
 unexport PYTHONDONTWRITEBYTECODE
 export UV_PYTHON := $(shell command -v python3)
 
-.PHONY: demo test test-all env clean parity
+.PHONY: demo test test-all env clean parity device-wheels
 
 $(UV):
 	python3 -m pip install --quiet --disable-pip-version-check --target $(TOOLS) uv==$(UV_VERSION)
@@ -39,3 +39,14 @@ parity: env
 	  python3 -m pip --python .venv/bin/python install torch==2.13.0
 	.venv/bin/python -c "import torch; print('parity against torch', torch.__version__)"
 	.venv/bin/python -m pytest -q -m torch tests/interop/test_torch_parity.py
+
+# The GPU machine's one prepared command (benchmarks/device.sh) runs on its own Python 3.12 with
+# its JAX, flax, optax and orbax; the other dependencies travel as wheels in .whl (ignored).
+DEVICE_WHEELS := grain==0.2.19 array-record==0.10.0 dm-tree==0.1.10 more-itertools==11.2.1 \
+  nuscenes-devkit==1.2.0 pyquaternion==0.9.9 ml-collections==1.1.0 motmetrics==1.4.0 \
+  xmltodict==1.1.1 tensorboardx==2.6.5 shapely==2.2.0 descartes==1.1.0 fire==0.7.1 \
+  termcolor==3.4.0 pycocotools==2.0.11 cachetools==8.0.5 parameterized==0.9.0
+device-wheels:
+	python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 \
+	  --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_24_x86_64 \
+	  --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl $(DEVICE_WHEELS)

@@ -9,6 +9,9 @@ Each benchmark lives in its own module and returns a flat dict of figures:
   eval   benchmarks/evaluation.py   the devkit's sequential TrackingEval vs the per-class process pool
   clip   benchmarks/clip.py   the clip loss's gradient through the soft tracker vs the hard scan,
          per clip length (ms and XLA temporary memory)
+  device benchmarks/device.py the one command for a GPU machine (at most 8 minutes): the paper
+         config's train step in float32 and bfloat16, the forward pass, scene-mode tracking,
+         the association's methods and the demo's training for two minutes, scored
   forward_vs_torch   benchmarks/torch_forward.py   our jitted forward vs PyTorch CenterFusion on the
          same imported weights (needs torch; reports forward_vs_torch_skipped without it)
 
@@ -52,6 +55,7 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
     'eval': ('benchmarks.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
     'clip': ('benchmarks.clip', 'bench_clip', {},
              {'lengths': (2, 4), 'clips': 2, 'repeats': 1, 'train_lengths': ()}),
+    'device': ('benchmarks.device', 'bench_device', {'quick': False}, {'quick': True}),
     'forward_vs_torch': ('benchmarks.torch_forward', 'bench_forward_vs_torch', {},
                          {'input_wh': (256, 128), 'reps': 1, 'torch_reps': 1}),
 }
@@ -144,15 +148,19 @@ def _check_flat(what: str, figures: Any) -> dict[str, Any]:
   return out
 
 
-def run_benchmark(what: str, quick: bool = False) -> dict[str, Any]:
-  """The flat figures of benchmark `what`, with the machine and flags (see the module doc)."""
+def run_benchmark(what: str, quick: bool = False, json_path: str | None = None
+                  ) -> dict[str, Any]:
+  """The flat figures of benchmark `what`, with the machine and flags (see the module doc).
+
+  json_path: where the benchmark may write its finished figures as it goes (the device one).
+  """
   if what not in BENCHMARKS:
     raise BenchError(f'unknown benchmark {what!r}: expected one of {", ".join(BENCHMARKS)}')
   module, name, full, fast = BENCHMARKS[what]
   fn = getattr(importlib.import_module(module), name)
   load = os.getloadavg()
   t0 = time.perf_counter()
-  figures = _check_flat(what, _call(fn, fast if quick else full))
+  figures = _check_flat(what, _call(fn, {**(fast if quick else full), 'json_path': json_path}))
   wall = time.perf_counter() - t0
   return {'benchmark': what, 'quick': bool(quick), **machine(load), **figures,
           'bench_wall_s': round(wall, 2)}
@@ -189,7 +197,8 @@ def table(figures: Mapping[str, Any]) -> str:
 
 def run(args) -> int:
   """`cftrack bench`: args.what, args.json (path or None), args.quick."""
-  figures = run_benchmark(args.what, bool(getattr(args, 'quick', False)))
+  figures = run_benchmark(args.what, bool(getattr(args, 'quick', False)),
+                          getattr(args, 'json', None))
   text = json.dumps(figures, indent=1, sort_keys=False)
   print(table(figures))
   print(text)

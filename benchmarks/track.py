@@ -184,8 +184,10 @@ def _rig(scene: camera_tracking.Scene, yaws=RIG_YAWS) -> camera_tracking.Scene:
   return jax.tree.map(lambda *a: np.stack(a), *cams)
 
 
-def bench_six_cameras(frames: int = 8, repeats: int = 3) -> dict:
-  """Scene mode against camera mode on six-camera samples, with the small config's network.
+def bench_six_cameras(frames: int = 8, repeats: int = 3, config=None,
+                      scene_only: bool = False) -> dict:
+  """Scene mode against camera mode on six-camera samples, with the small config's network
+  (or `config`'s, at its resolution; scene_only: scene_mode_ms_per_sample alone).
 
   scene_mode_ms_per_sample: scene_tracking.track_scene (network on the six images, lift, merge,
   association, update) per sample; camera_mode_ms_per_sample: the six (scene, camera) scans
@@ -199,7 +201,7 @@ def bench_six_cameras(frames: int = 8, repeats: int = 3) -> dict:
   from cftrack_jax.model import inference  # pylint: disable=g-import-not-at-top
   from cftrack_jax.model import network  # pylint: disable=g-import-not-at-top
   from cftrack_jax.tracking import scene as scene_tracking  # pylint: disable=g-import-not-at-top
-  cfg = synthetic_small.get_config()
+  cfg = config or synthetic_small.get_config()
   hw = (cfg.data.input_h, cfg.data.input_w)
   rig = _rig(synthetic_scene(frames, input_hw=hw))
   rig = rig.replace(extra=None)
@@ -213,6 +215,10 @@ def bench_six_cameras(frames: int = 8, repeats: int = 3) -> dict:
   scene_fn = jax.jit(lambda v, s: scene_tracking.track_scene(detect, v, s, track_cfg, merge,
                                                              return_detections=True))
   _, (_, dets) = scene_fn(variables, rig)
+  if scene_only:
+    return {'six_cameras_frames': frames, 'six_cameras_input': f'{hw[1]}x{hw[0]}',
+            'scene_mode_ms_per_sample': suite.median_ms(lambda: scene_fn(variables, rig),
+                                                        repeats) / frames}
   camera_fn = jax.jit(lambda v, s: camera_tracking.track_scenes(detect, v, s, track_cfg))
   net_fn = jax.jit(jax.vmap(jax.vmap(
       lambda f: detect(variables, f, jnp.zeros(hw + (1,)), f.image, None))))

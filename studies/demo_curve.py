@@ -25,14 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import shutil
 
 from cftrack_jax.configs import synthetic_small
 from cftrack_jax.core import config_util
 from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.data import synth
-from cftrack_jax.evaluation import evaluate
-from cftrack_jax.evaluation import track as track_lib
+from cftrack_jax.evaluation import demo
 from cftrack_jax.training import cftrack_task
 from cftrack_jax.training import metrics as metrics_lib
 from cftrack_jax.training import trainer
@@ -42,7 +40,6 @@ VERSION = 'v1.0-mini'
 
 def _world(workdir: pathlib.Path, preset: str = 'default') -> pathlib.Path:
   """The demo's synthetic world of `preset`, written once into WORKDIR/world[_PRESET]."""
-  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
   data = workdir / f'world{demo.preset_suffix(preset)}'
   if not (data / VERSION / 'scene.json').exists():
     synth.write_dataset(data, scenes=demo.SYNTH_SCENES, samples_per_scene=demo.SYNTH_SAMPLES,
@@ -50,32 +47,10 @@ def _world(workdir: pathlib.Path, preset: str = 'default') -> pathlib.Path:
   return data
 
 
-def _boxes(results_json: pathlib.Path) -> int:
-  """Number of boxes in a nuScenes results file (0 when it does not exist)."""
-  if not results_json.exists():
-    return 0
-  return sum(len(v) for v in json.loads(results_json.read_text())['results'].values())
-
-
 def _score(cfg, run: pathlib.Path, step: int, data: pathlib.Path, nusc) -> dict:
   """Tracks and evaluates mini_val with the checkpoint of `step`."""
-  run_cfg = track_lib.run_config(str(run / 'train'), None, (), str(data), VERSION)
-  out = run / f'results_{step}'
-  track_lib.track(run_cfg, out, checkpoint=str(run / 'train'), split=cfg.data.val_split,
-                  nusc=nusc, step=step)
-  src = out
-  if not _boxes(out / 'tracking_results.json'):
-    # No track above the thresholds (an early checkpoint): the devkit refuses an empty
-    # submission, so the detections are scored alone and the tracking scores nothing found.
-    src = out / 'detection_only'
-    src.mkdir(exist_ok=True)
-    shutil.copy(out / 'detection_results.json', src / 'detection_results.json')
-  m = evaluate.evaluate(src, data, VERSION, cfg.data.val_split, out_dir=out, nusc=nusc,
-                        render=False)
-  d = m['detection']
-  t = m.get('tracking', dict(amota=0.0, recall=0.0, ids=0))
-  return dict(map=d['map'], nds=d['nds'], mate=d['mate'], amota=t['amota'], recall=t['recall'],
-              ids=t['ids'])
+  return demo.score_checkpoint(cfg, run / 'train', data, run / f'results_{step}', VERSION,
+                               step=step, nusc=nusc)
 
 
 def curve(workdir, name: str, steps: int, every: int, overrides=(),
@@ -95,7 +70,6 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
   run = workdir / name
   cfg = synthetic_small.get_config() if config is None else config_util.load_config(config)
   cfg.dataroot, cfg.version = str(data), VERSION
-  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
   cfg.cache_dir = str(workdir / f'cache{demo.preset_suffix(preset)}')
   cfg.total_steps = steps
   cfg.train.max_minutes = 0.0
@@ -128,7 +102,6 @@ def curve(workdir, name: str, steps: int, every: int, overrides=(),
 def export(workdir, name: str, commit: str, command: str) -> dict:
   """The run WORKDIR/NAME's final variables and curve as the demo's reference checkpoint
   (cftrack_jax/evaluation/demo.py export_reference); commit: the commit the run's code was at."""
-  from cftrack_jax.evaluation import demo  # pylint: disable=g-import-not-at-top
   run = pathlib.Path(workdir) / name
   curve_json = json.loads((run / 'curve.json').read_text())
   return demo.export_reference(run, curve_json, command, commit)

@@ -40,6 +40,9 @@ STUDIES = {
     'radar-depth': ('cftrack_jax.evaluation.radar_depth', 'studies/configs/radar_depth.py',
                     '--config.split=mini_train', "a trained network's depth error, primary head "
                     'against the radar secondary head, for objects with and without radar'),
+    'scale': ('studies.scale', 'studies/configs/scale.py', '--config.sizes=15,50,150',
+              'synth, convert, track and eval of val-sized synthetic worlds at several sizes: '
+              'wall time and peak memory of each stage, and their growth'),
     'capacity': ('studies.capacity', 'studies/configs/capacity.py', '--config.slots=256',
                  "scene mode's track pool: num_slots x max_age on six-camera ground truth, "
                  'noise-free and noisy, with what each pool lost'),
@@ -98,6 +101,10 @@ def add_flags(p: argparse.ArgumentParser) -> None:
   _add_roots(q, 'a six-camera nuScenes-layout dataroot (repeat for several); its mini_val')
   q.add_argument('--out', default='runs/study/capacity.json',
                  help='report JSON (kept row by row; a rerun runs only new rows) and .md')
+
+  q = studies['scale']
+  q.add_argument('--workdir', default='runs/scale', help='the worlds, caches, results and '
+                 'scale.json')
 
   q = studies['demo-curve']
   q.add_argument('--name', required=True, help='the run: WORKDIR/NAME')

@@ -46,8 +46,8 @@ import pathlib
 import socket
 import sys
 import time
-import zipfile
 from typing import Sequence
+import zipfile
 
 import numpy as np
 
@@ -260,6 +260,16 @@ def shard_sequences(seqs: Sequence[nuscenes_reader.SequenceInfo], shard: tuple[i
   return [s for s in seqs if s.scene_name in mine]
 
 
+def sequence_files(seq: nuscenes_reader.SequenceInfo) -> list[str]:
+  """The cache file names of a sequence's samples, in time order."""
+  return [sample_file(seq, i) for i in range(len(seq.sample_tokens))]
+
+
+# convert()'s stats that are not summed counts.
+_NOT_COUNTS = ('sequences', 'old_format_files_removed', 'workers', 'shard', 'seconds',
+               'samples_per_s')
+
+
 def _complete(folder: pathlib.Path, names: Sequence[str]) -> bool:
   """Whether the sequence's index lists exactly `names` and each of them is on disk."""
   index = folder / INDEX
@@ -278,7 +288,7 @@ def convert_sequence(reader: nuscenes_reader.Reader, out: pathlib.Path,
   (samples_written, samples_skipped and the reader's counts of the samples written)."""
   folder = out / seq.scene_name / seq.camera
   folder.mkdir(parents=True, exist_ok=True)
-  names = [sample_file(seq, i) for i in range(len(seq.sample_tokens))]
+  names = sequence_files(seq)
   stats = collections.Counter()
   if _complete(folder, names):
     stats['samples_skipped'] = len(names)
@@ -368,11 +378,6 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
   """
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   workers = workers or os.cpu_count() or 1
-  if workers > 1 and _jax_running():
-    # Forking this process would copy JAX's threads: convert in a fresh one, which forks.
-    return _in_fresh_process(dataroot, version, str(out), tuple(cameras), data_cfg,
-                             scene_names=scene_names, progress=progress, workers=workers,
-                             shard=tuple(shard))
   if nusc is None:
     nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   t0 = time.perf_counter()   # the devkit's table loading is not counted
@@ -382,18 +387,35 @@ def convert(dataroot: str, version: str, out: str | os.PathLike, cameras: Sequen
   out.mkdir(parents=True, exist_ok=True)
   removed = _check_meta(out, dataroot, version, opts)
   seqs = shard_sequences(reader.sequences(cameras, scene_names), shard)
-  workers = max(1, min(workers, len(seqs)))
+  done = {(s.scene_name, s.camera) for s in seqs
+          if _complete(out / s.scene_name / s.camera, sequence_files(s))}
+  todo = [s for s in seqs if (s.scene_name, s.camera) not in done]
+  workers = max(1, min(workers, len(todo)))
   stats = collections.Counter()
+  seconds = None
+  if workers > 1 and _jax_running():
+    # Forking this process would copy JAX's threads: the scenes with work left are converted
+    # in a fresh process (which reads the tables again and forks the workers); a finished cache
+    # never gets there.
+    scenes = sorted({s.scene_name for s in todo})
+    child = _in_fresh_process(dataroot, version, str(out), tuple(cameras), data_cfg,
+                              scene_names=scenes, progress=progress, workers=workers)
+    stats.update({k: v for k, v in child.items() if k not in _NOT_COUNTS})
+    seconds = child['seconds']   # its conversion alone, as in-process
+    done = {k for k in done if k[0] not in scenes}   # the child counted those
+    todo = []
+  stats['samples_skipped'] += sum(len(s.sample_tokens) for s in seqs
+                                  if (s.scene_name, s.camera) in done)
   # Closed (also on an error) before anything else is printed.
-  with tqdm(total=sum(len(s.sample_tokens) for s in seqs), unit='sample',
-            disable=not progress, desc='convert') as bar:
-    for samples, counts in _converted(reader, out, seqs, workers):
+  with tqdm(total=sum(len(s.sample_tokens) for s in todo), unit='sample',
+            disable=not progress or not todo, desc='convert') as bar:
+    for samples, counts in _converted(reader, out, todo, workers):
       stats.update(counts)
       bar.update(samples)
   stats = {'samples_written': 0, 'samples_skipped': 0, **stats, 'sequences': len(seqs),
            'old_format_files_removed': removed, 'workers': workers,
            'shard': f'{shard[0]}/{shard[1]}'}
-  stats['seconds'] = time.perf_counter() - t0
+  stats['seconds'] = time.perf_counter() - t0 if seconds is None else seconds
   stats['samples_per_s'] = stats['samples_written'] / max(stats['seconds'], 1e-9)
   return stats
 

@@ -41,6 +41,7 @@ import dataclasses
 import hashlib
 import json
 import pathlib
+import types as pytypes
 from typing import Sequence
 
 import grain
@@ -56,15 +57,26 @@ from cftrack_jax.data import radar as radar_lib
 
 
 # ----------------------------------------------------------------------------- sequences on disk
-def split_scenes(split: str | None) -> set[str] | None:
-  """Scene names of a devkit split (create_splits_scenes); None / 'all' = every scene."""
+def split_scenes(split: str | None, dataroot=None, version: str | None = None
+                 ) -> set[str] | None:
+  """Scene names of a devkit split (create_splits_scenes) or of a custom split of
+  DATAROOT/VERSION/splits.json (the devkit's custom splits, which `cftrack eval` scores too);
+  None / 'all' = every scene."""
   if split in (None, '', 'all'):
     return None
-  from nuscenes.utils.splits import create_splits_scenes  # pylint: disable=g-import-not-at-top
-  splits = create_splits_scenes()
-  if split not in splits:
-    raise ValueError(f'unknown split {split!r}; expected one of {sorted(splits)} or "all"')
-  return set(splits[split])
+  # pylint: disable-next=g-import-not-at-top
+  from nuscenes.utils import splits as nusc_splits
+  splits = nusc_splits.create_splits_scenes()
+  if split in splits:
+    return set(splits[split])
+  if dataroot is not None and (pathlib.Path(dataroot) / version / 'splits.json').is_file():
+    where = pytypes.SimpleNamespace(dataroot=str(dataroot), version=version)
+    try:
+      return set(nusc_splits.get_scenes_of_custom_split(split, where))
+    except ValueError:
+      pass
+  raise ValueError(f'unknown split {split!r}; expected one of {sorted(splits)}, "all" or a '
+                   'custom split of DATAROOT/VERSION/splits.json')
 
 
 def cached_sequences(cache_dir, split: str | None, cameras: Sequence[str], data_cfg
@@ -76,7 +88,7 @@ def cached_sequences(cache_dir, split: str | None, cameras: Sequence[str], data_
     if meta['reader'][key] != data_cfg[key]:
       raise DataError(str(pathlib.Path(cache_dir) / convert.META), f'reader.{key}',
                       f'cache has {meta["reader"][key]}, config asks for {data_cfg[key]}')
-  scenes = split_scenes(split)
+  scenes = split_scenes(split, meta.get('dataroot'), meta.get('version'))
   return [s for s in seqs if s['camera'] in cameras
           and (scenes is None or s['scene_name'] in scenes)]
 
@@ -394,7 +406,7 @@ def _stack_padded(items: list[dict], t_max: int) -> dict:
 def _records_from_dataroot(dataroot, version, split, cameras, data_cfg) -> list[list[dict]]:
   nusc = nuscenes_reader.load_nuscenes(version, dataroot)
   reader = nuscenes_reader.Reader(nusc, nuscenes_reader.ReaderOptions.from_config(data_cfg))
-  scenes = split_scenes(split)
+  scenes = split_scenes(split, dataroot, version)
   out = []
   for seq in reader.sequences(cameras, None if scenes is None else sorted(scenes)):
     recs = []

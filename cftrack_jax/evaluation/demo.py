@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import shutil
 import time
 
 from flax import traverse_util
@@ -107,10 +108,19 @@ def export_reference(run_dir: str | pathlib.Path, curve: dict, command: str, com
   minutes = metrics_lib.train_minutes(run_dir / 'train' / 'metrics.jsonl', int(
       config_util.read_run_config(run_dir / 'train' / 'config.json').batch_size))
   logged = [s for s in minutes if s <= steps]
+  # A run that continued the committed reference (--config.init_from=<its run folder>, written by
+  # `cftrack demo`) records that reference's provenance, not the local path, which the demo
+  # would otherwise apply as an override.
+  overrides = [o for o in curve['overrides'] if not o.startswith('init_from=')]
+  continued = None
+  if len(overrides) < len(curve['overrides']) and (ref_dir / 'provenance.json').is_file():
+    old = json.loads((ref_dir / 'provenance.json').read_text())
+    continued = {k: old.get(k) for k in ('command', 'commit', 'date', 'steps', 'train_minutes',
+                                         'sha256', 'continued_from')}
   prov = dict(command=command, commit=commit, date=time.strftime('%Y-%m-%d'), steps=int(steps),
               train_minutes=round(minutes[max(logged)], 1) if logged else 0.0,
-              preset=curve['preset'],
-              overrides=curve['overrides'], config='cftrack_jax/configs/synthetic_small.py',
+              continued_from=continued, preset=curve['preset'],
+              overrides=overrides, config='cftrack_jax/configs/synthetic_small.py',
               world=dict(scenes=SYNTH_SCENES, samples_per_scene=SYNTH_SAMPLES,
                          cameras=['CAM_FRONT'], seed=0, preset=curve['preset']),
               sha256=import_weights.sha256(path), bytes=path.stat().st_size,
@@ -125,6 +135,34 @@ def reference_run_folder(out: pathlib.Path, cfg, variables: dict, steps: int) ->
   if out.is_dir():
     return out
   return run_folder.write(out, cfg, run_folder.state_from_variables(variables, cfg), steps)
+
+
+def _boxes(results_json: pathlib.Path) -> int:
+  """Number of boxes in a nuScenes results file (0 when it does not exist)."""
+  if not results_json.exists():
+    return 0
+  return sum(len(v) for v in json.loads(results_json.read_text())['results'].values())
+
+
+def score_checkpoint(cfg, run_dir: pathlib.Path, data: pathlib.Path, out: pathlib.Path,
+                     version: str = 'v1.0-mini', step: int | None = None, nusc=None) -> dict:
+  """Tracks cfg.data.val_split of `data` with run_dir's checkpoint `step` (None: the last) into
+  `out` and scores it with the devkit: {map, nds, mate, amota, recall, ids}."""
+  run_cfg = track_lib.run_config(str(run_dir), None, (), str(data), version)
+  split = cfg.data.val_split
+  track_lib.track(run_cfg, out, checkpoint=str(run_dir), split=split, nusc=nusc, step=step)
+  src = out
+  if not _boxes(out / 'tracking_results.json'):
+    # No track above the thresholds (an early checkpoint): the devkit refuses an empty
+    # submission, so the detections are scored alone and the tracking scores nothing found.
+    src = out / 'detection_only'
+    src.mkdir(exist_ok=True)
+    shutil.copy(out / 'detection_results.json', src / 'detection_results.json')
+  m = evaluate.evaluate(src, data, version, split, out_dir=out, nusc=nusc, render=False)
+  d = m['detection']
+  t = m.get('tracking', dict(amota=0.0, recall=0.0, ids=0))
+  return dict(map=d['map'], nds=d['nds'], mate=d['mate'], amota=t['amota'], recall=t['recall'],
+              ids=t['ids'])
 
 
 def preset_suffix(preset: str) -> str:
@@ -179,8 +217,9 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
     trainer.train(cfg, run_dir, cftrack_task.make_task(cfg))
   else:
     run_dir = reference_run_folder(work / 'reference', cfg, variables, prov['steps'])
-    print(f"[demo] the reference checkpoint ({prov['steps']} steps, "
-          f"{prov['train_minutes']:g} training minutes at commit {prov['commit']}; "
+    steps, minutes = _trained(prov)
+    print(f"[demo] the reference checkpoint ({steps} steps, "
+          f"{minutes:g} training minutes, last at commit {prov['commit']}; "
           f'sha256 checked) in {run_dir}; `cftrack demo --train` trains one instead')
 
   results = work / 'results'
@@ -209,13 +248,23 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   pictures = viz.render_scene(nusc, results / 'tracking_results.json', scene,
                               work / 'pictures', fmt='gif')
   out = dict(metrics=metrics, ablation=table, timing=timing, reference=prov and {
-                 k: prov[k] for k in ('commit', 'steps', 'train_minutes', 'sha256', 'command')},
+                 k: prov.get(k) for k in ('commit', 'steps', 'train_minutes', 'sha256', 'command',
+                                          'continued_from')},
              paths=dict(workdir=str(work), results=str(results), run=str(run_dir),
                         loss_curve=str(run_dir / 'loss_curve.png') if train else None,
                         pictures=str(work / 'pictures'), video=str(pictures.get('video'))),
              minutes=(time.perf_counter() - t_start) / 60, world=None if dataroot else world)
   (work / 'demo.json').write_text(json.dumps(out, indent=1, default=str) + '\n')
   return out
+
+
+def _trained(prov: dict) -> tuple[int, float]:
+  """(steps, training minutes) of a reference and of the runs it continued."""
+  steps, minutes = int(prov['steps']), float(prov['train_minutes'])
+  if prov.get('continued_from'):
+    more = _trained(prov['continued_from'])
+    steps, minutes = steps + more[0], round(minutes + more[1], 1)
+  return steps, minutes
 
 
 def summary(out: dict) -> str:
@@ -228,8 +277,9 @@ def summary(out: dict) -> str:
   world = out.get('world')
   where = f"the synthetic world's {world} preset" if world else 'the'
   if ref:
+    steps, minutes = _trained(ref)
     what = (f"What ran: the reference checkpoint (cftrack_jax/configs/synthetic_small.py trained "
-            f"{ref['steps']} steps, {ref['train_minutes']:g} training minutes, at commit "
+            f"{steps} steps, {minutes:g} training minutes, last at commit "
             f"{ref['commit']}; `cftrack demo --train` trains from scratch instead) tracked "
             f"{where} held-out scenes (mini_val)")
   else:

@@ -33,3 +33,17 @@ def test_cache_of_another_dataset_is_refused(synth_root, real_root, tmp_path):
   with pytest.raises(nuscenes_reader.DataError, match='dataroot'):
     convert.convert(str(real_root), 'v1.0-mini', out, ('CAM_FRONT',), cfg.data, progress=False)
   assert sorted(p.name for p in out.rglob('*')) == before   # nothing written or removed
+
+
+def test_on_demand_conversion_uses_the_configs_workers(tmp_path, monkeypatch):
+  """train and track convert through ensure_cache in data.convert_workers processes; the
+  worker count is not a reader setting: it leaves the cache's key alone."""
+  cfg = synthetic_small.get_config()
+  cfg.dataroot, cfg.cache_dir = str(tmp_path / 'data'), ''
+  key = cache.cache_dir(cfg)
+  cfg.data.convert_workers = 4
+  assert cache.cache_dir(cfg) == key
+  seen = {}
+  monkeypatch.setattr(convert, 'convert', lambda *a, **kw: seen.update(kw))
+  cache.ensure_cache(cfg, progress=False)
+  assert seen['workers'] == 4

@@ -355,12 +355,12 @@ def test_shards_in_any_order_make_the_one_run_cache_byte_for_byte(tmp_path, synt
   jax.devices()   # JAX runs here: the workers run in a fresh process, which forks them
   shared = tmp_path / 'shared'
   last = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data, progress=False,
-                         workers=2, shard=(2, 3))
-  assert (last['sequences'], last['workers'], last['shard']) == (1, 1, '2/3')
-  for shard in ((1, 3), (0, 3)):   # the hosts finish in any order
-    s = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data, progress=False,
-                        nusc=synth_nusc, shard=shard)
-    assert s['sequences'] == (2 if shard == (0, 3) else 1)
+                         workers=2, shard=(1, 2))
+  assert (last['sequences'], last['workers'], last['shard']) == (2, 2, '1/2')
+  assert last['samples_written'] == 11
+  first = convert.convert(str(synth_root), 'v1.0-mini', shared, (CAM,), cfg.data,
+                          progress=False, nusc=synth_nusc, shard=(0, 2))   # finishes second
+  assert first['samples_written'] == stats['samples_written'] - 11
   assert _bytes(shared) == _bytes(one)
   assert len(convert.read_index(shared)) == 4
   # A finished cache is a directory scan: no sample is read or loaded again.
