@@ -35,14 +35,8 @@ import pathlib
 
 import pytest
 
-# The suite is bound by XLA's compile time, not by run time: without the backend's optimisation
-# passes the small config's train step compiles in 24 s instead of 39 s and runs 20% slower
-# (2026-12-23, this CPU). Tests, and the processes they start, inherit it; XLA_FLAGS set by the
-# caller is left as it is.
-os.environ.setdefault('XLA_FLAGS', '--xla_backend_optimization_level=0')
-
-from tests.helpers import results  # pylint: disable=g-import-not-at-top,wrong-import-position
-from tests.helpers import worlds  # pylint: disable=g-import-not-at-top,wrong-import-position
+from tests.helpers import results
+from tests.helpers import worlds
 
 ROOT = worlds.ROOT
 

@@ -101,9 +101,11 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
     if spb == 3:
       _, out, dets = results[1]
       assert not out.valid[1:].any() and not dets.valid[1:].any()   # the invalid copies
-      # The second batch was read while the device tracked the first (timing.json's hidden
-      # host time): some of the host time, never more than all of it.
-      assert 0 < timing['batch_host_hidden_s'] <= timing['batch_host_s']
+      # The second batch is read while the device tracks the first (timing.json's hidden host
+      # time): never more than all of the host time. How much is hidden depends on the load
+      # (none when the prefetching thread gets no core): benchmarks measure that, not tests.
+      assert timing['batch_host_s'] > 0
+      assert 0 <= timing['batch_host_hidden_s'] <= timing['batch_host_s']
     split_lib.write_results(results, seqs, tmp_path / str(spb))
     texts.append({k: (tmp_path / str(spb) / f'{k}_results.json').read_text()
                   for k in ('tracking', 'detection')})
