@@ -11,6 +11,8 @@ user runs them, each in its own process:
     eval     cftrack eval --split scale (the per-class process pool on 20+ scenes)
     eval_sequential  the same with --processes 1 (the devkit's own sequential evaluation)
 
+(eval and eval_sequential at the config's eval_sizes and sequential_eval_sizes only: the
+devkit's evaluation is the slow stage)
 and records each stage's wall time and peak memory into W/scale.json: peak_rss_mib, the largest
 single process (os.wait4's ru_maxrss), and peak_tree_mib, the process tree together (its summed
 Pss, sampled every 0.25 s: the convert workers' shared pages counted once), with the least-squares line
@@ -128,13 +130,13 @@ def write_split(data: pathlib.Path) -> int:
 
 
 def fit(rows: list[dict], stage: str) -> dict:
-  """seconds = a + b x scenes and peak MiB = a + b x scenes (least squares), with the
-  extrapolations to nuScenes val and trainval."""
+  """seconds = a + b x scenes and peak MiB = a + b x scenes (least squares; from one size:
+  proportional, a = 0), with the extrapolations to nuScenes val and trainval."""
   n = np.array([r['scenes'] for r in rows], float)
-  out = {}
+  out = {'sizes': [int(k) for k in n]}
   for what in ('wall_s', 'peak_rss_mib', 'peak_tree_mib'):
     y = np.array([r[stage].get(what, np.nan) for r in rows], float)
-    b, a = np.polyfit(n, y, 1) if len(n) > 1 else (0.0, y[0])
+    b, a = np.polyfit(n, y, 1) if len(n) > 1 else (y[0] / n[0], 0.0)
     out[what] = dict(a=round(float(a), 3), b_per_scene=round(float(b), 4),
                      val=round(float(a + b * VAL_SCENES), 1),
                      trainval=round(float(a + b * TRAINVAL_SCENES), 1))
@@ -154,7 +156,8 @@ def run(args: argparse.Namespace) -> int:
     row = rows.get(n, dict(scenes=n))
     cmds, data = stage_commands(c, n, work)
     for stage in STAGES:
-      if stage in row or (stage == 'eval_sequential' and not c.sequential_eval):
+      sizes = dict(eval=c.eval_sizes, eval_sequential=c.sequential_eval_sizes).get(stage, ())
+      if stage in row or (sizes and n not in sizes):
         continue
       if stage == 'synth' and (data / VERSION / 'scene.json').exists():
         continue   # written by an earlier run whose row was not finished
@@ -170,8 +173,12 @@ def run(args: argparse.Namespace) -> int:
       row['samples'] = write_split(data)
       row['images'] = row['samples'] * len(c.cameras)
   ordered = [rows[k] for k in sorted(rows) if k in c.sizes]
-  done = [s for s in STAGES if all(s in r for r in ordered)]
-  out = dict(head=head, rows=ordered, fits={s: fit(ordered, s) for s in done})
+  fits = {}
+  for stage in STAGES:
+    measured = [r for r in ordered if stage in r]
+    if measured:
+      fits[stage] = fit(measured, stage)
+  out = dict(head=head, rows=ordered, fits=fits)
   path.write_text(json.dumps(out, indent=1) + '\n')
   print(json.dumps(out['fits'], indent=1))
   return 0

@@ -10,5 +10,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.cameras = ('CAM_FRONT',)        # the channels written, converted and tracked
   c.workers = 2                     # cftrack convert --workers
   c.config = 'paper_nuscenes'       # the reader settings and the scene-mode tracker
-  c.sequential_eval = True          # also time `cftrack eval --processes 1` (the devkit's own)
+  # The devkit's evaluation is the slow stage (about 15 s per scene on 2 cores): the sizes at
+  # which `cftrack eval` runs, and those at which `--processes 1` (the devkit's own sequential
+  # evaluation) is timed beside it; () = every size.
+  c.eval_sizes = ()
+  c.sequential_eval_sizes = ()
   return c

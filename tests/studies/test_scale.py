@@ -57,3 +57,4 @@ def test_a_small_scale_run_measures_every_stage(tmp_path):
     for stage in scale.STAGES:
       assert row[stage]['wall_s'] > 0 and row[stage]['peak_rss_mib'] > 0, (row['scenes'], stage)
   assert set(out['fits']) == set(scale.STAGES)
+  assert out['fits']['track']['wall_s']['trainval'] > 0
