@@ -21,7 +21,8 @@ finished sections; `--json FILE` names the file):
   (cftrack_jax/assets/demo_reference/provenance.json) says what a GPU minute buys;
   demo_train_s is the wall time (compilation included), demo_step_minutes the steps' own.
 
-A section that would start after the time budget is skipped (<section>_skipped: 'time budget');
+A section that would start after the time budget is skipped (<section>_skipped: 'time budget';
+--quick has no budget: every section runs);
 one that fails records <section>_error and the others still run. `--quick` runs every section
 at CPU sizes (the small config, batch 2, a 2 x 4 world, two demo steps from the reference
 checkpoint so that the devkit has detections to score; the train step and the forward in

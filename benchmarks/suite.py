@@ -55,7 +55,8 @@ BENCHMARKS: dict[str, tuple[str, str, dict[str, Any], dict[str, Any]]] = {
     'eval': ('benchmarks.evaluation', 'bench_eval', {'quick': False}, {'quick': True}),
     'clip': ('benchmarks.clip', 'bench_clip', {},
              {'lengths': (2, 4), 'clips': 2, 'repeats': 1, 'train_lengths': ()}),
-    'device': ('benchmarks.device', 'bench_device', {'quick': False}, {'quick': True}),
+    'device': ('benchmarks.device', 'bench_device', {'quick': False},
+               {'quick': True, 'budget_s': float('inf')}),   # a smoke test: every section
     'forward_vs_torch': ('benchmarks.torch_forward', 'bench_forward_vs_torch', {},
                          {'input_wh': (256, 128), 'reps': 1, 'torch_reps': 1}),
 }
