@@ -25,6 +25,8 @@ import pathlib
 import tempfile
 import time
 
+from cftrack_jax.configs import paper_nuscenes
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = {'paper': ROOT / 'cftrack_jax' / 'configs' / 'paper_nuscenes.py',
            'small': ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'}
@@ -40,8 +42,7 @@ def default_dataroot_6cam() -> pathlib.Path:
                                      ROOT.parent / 'shared' / 'fixtures' / 'nuscenes_real_6cam'))
 
 
-CAMERAS6 = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_BACK_RIGHT', 'CAM_BACK', 'CAM_BACK_LEFT',
-            'CAM_FRONT_LEFT')
+CAMERAS6 = paper_nuscenes.CAMERAS   # the six cameras, in the paper config's order
 
 
 def bench_convert_workers(dataroot: str | os.PathLike | None = None, version: str = 'v1.0-mini',
