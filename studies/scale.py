@@ -33,6 +33,7 @@ import time
 
 import numpy as np
 
+from cftrack_jax.data import synth
 from studies import configs as study_configs
 
 SPLIT = 'scale'
@@ -123,10 +124,7 @@ def stage_commands(c, n: int, work: pathlib.Path) -> dict[str, list[str]]:
 
 def write_split(data: pathlib.Path) -> int:
   """Every scene of the world as the custom split SPLIT; returns the number of samples."""
-  tables = data / VERSION
-  scenes = json.loads((tables / 'scene.json').read_text())
-  (tables / 'splits.json').write_text(json.dumps({SPLIT: [s['name'] for s in scenes]}) + '\n')
-  return sum(s['nbr_samples'] for s in scenes)
+  return synth.write_custom_split(data, SPLIT)
 
 
 def fit(rows: list[dict], stage: str) -> dict:

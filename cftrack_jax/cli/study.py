@@ -43,6 +43,10 @@ STUDIES = {
     'scale': ('studies.scale', 'studies/configs/scale.py', '--config.sizes=15,50,150',
               'synth, convert, track and eval of val-sized synthetic worlds at several sizes: '
               'wall time and peak memory of each stage, and their growth'),
+    'heldout': ('studies.heldout', 'studies/configs/heldout.py', '--config.mode=scene',
+                'trained checkpoints tracked and scored on held-out synthetic worlds: devkit '
+                'metrics as mean and spread over the worlds, the association ablation on the '
+                "network's own detections"),
     'capacity': ('studies.capacity', 'studies/configs/capacity.py', '--config.slots=256',
                  "scene mode's track pool: num_slots x max_age on six-camera ground truth, "
                  'noise-free and noisy, with what each pool lost'),
@@ -105,6 +109,12 @@ def add_flags(p: argparse.ArgumentParser) -> None:
   q = studies['scale']
   q.add_argument('--workdir', default='runs/scale', help='the worlds, caches, results and '
                  'scale.json')
+
+  q = studies['heldout']
+  q.add_argument('--workdir', default='runs/heldout',
+                 help='the worlds, their caches, the results and heldout.json / .md')
+  q.add_argument('--checkpoint', action='append', metavar='NAME=RUN',
+                 help='a cftrack train run folder to score, named in the tables (repeat)')
 
   q = studies['demo-curve']
   q.add_argument('--name', required=True, help='the run: WORKDIR/NAME')

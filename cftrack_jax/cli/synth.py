@@ -23,6 +23,9 @@ def add_flags(p: argparse.ArgumentParser) -> None:
   # pylint: disable-next=g-import-not-at-top (numpy only, and only to parse)
   from cftrack_jax.data.synth import world as synth_world
   p.add_argument('--seed', type=int, default=0)
+  p.add_argument('--split', default='',
+                 help='also write v1.0-mini/splits.json with every scene in this custom split '
+                 '(`cftrack track/eval --split NAME`: a held-out set larger than mini_val)')
   p.add_argument('--preset', default='default', choices=tuple(synth_world.PRESETS),
                  help="the world: 'default' (the hard one), 'demo' (objects within 40 m "
                  'ahead, sparser, a radar that sees more; README, "The demo") or \'dense\' (a '

@@ -181,15 +181,18 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   load_s = time.perf_counter() - t0
   cfg, detect_fn, detector_params, extras = detector(cfg, scenes, checkpoint, detections, noise,
                                                      step)
-  results, timing = split_lib.track_split(cfg, scenes, detect_fn, detector_params,
-                                          scenes_per_batch, extras=extras)
-  seqs = [seq for groups, _, _ in results for group in groups for seq in group]
+  created = not out_dir.exists()
+  out_dir.mkdir(parents=True, exist_ok=True)
+  try:   # each batch exported as it ends (memory: one batch's outputs, whatever the split)
+    with split_lib.SplitWriter(out_dir, radar=bool(checkpoint)) as written:   # radar: a network
+      _, timing = split_lib.track_split(cfg, scenes, detect_fn, detector_params,
+                                        scenes_per_batch, extras=extras, on_batch=written.add)
+  except BaseException:
+    if created and not any(out_dir.iterdir()):
+      out_dir.rmdir()   # a run that fails leaves nothing (and an earlier run's files as they were)
+    raise
   t0 = time.perf_counter()
-  out_dir.mkdir(parents=True, exist_ok=True)   # only now: a run that fails leaves nothing
-  cut = {}
-  split_lib.write_results(results, seqs, out_dir, cut=cut)
-  split_lib.save_detections(out_dir / 'detections.npz', [d for _, _, d in results])
-  lost = split_lib.lost_per_scene(results, cut, radar=bool(checkpoint))   # only a network: radar
+  lost = written.lost_per_scene
   lost_total = {name: sum(c[name] for c in lost.values()) for name in split_lib.CAPACITIES}
   (out_dir / 'run.json').write_text(json.dumps(dict(
       config=cfg.to_dict(), checkpoint=checkpoint, detections=detections, noise=noise,
@@ -198,13 +201,11 @@ def track(cfg, out_dir, checkpoint: str | None = None, detections: str | None = 
   for line in split_lib.capacity_warnings(lost, cfg):
     print(f'cftrack track: {line}', file=sys.stderr)
   io_s = load_s + time.perf_counter() - t0
-  num_frames = sum(s.num_frames for s in seqs)
-  per_frame = lambda sec: sec / max(num_frames, 1) * 1e3
+  per_frame = lambda sec: sec / max(written.frames, 1) * 1e3
   timing = dict(
-      frames=num_frames, sequences=len(seqs),
-      padded_frames=sum(int(np.prod(d.valid.shape[:3])) for _, _, d in results),
+      frames=written.frames, sequences=written.sequences, padded_frames=written.padded_frames,
       compile_s=timing['compile_s'], track_ms_per_frame=per_frame(timing['track_s']),
-      host_io_ms_per_frame=per_frame(io_s + timing['batch_host_s']),
+      host_io_ms_per_frame=per_frame(io_s + timing['batch_host_s'] + timing['export_s']),
       host_hidden_ms_per_frame=per_frame(timing['batch_host_hidden_s']),
       device=str(jax.devices()[0]), lost=lost_total, lost_per_scene=lost)
   if checkpoint:

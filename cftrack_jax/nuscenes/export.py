@@ -119,17 +119,12 @@ def _boxes(outputs, trans, size, rot, vel, sample_tokens, kind: str) -> dict[str
   return out
 
 
-def results_dict(per_sequence: Iterable[Mapping[str, list[dict]]], all_sample_tokens: Iterable[str],
-                 kind: str = 'tracking', meta: Mapping[str, bool] | None = None,
-                 cut: dict | None = None) -> dict:
-  """Pools sequences into the submission dict {'meta': ..., 'results': {token: [...]}}.
-
-  Every token of all_sample_tokens is present; a sample keeps its 500 best boxes by score
-  (nuScenes' limit); cut, when given, gets {token: boxes left out} of each sample that had
-  more. A token produced by a sequence but absent from all_sample_tokens raises ExportError.
-  """
+def _pool(per_sequence: Iterable[Mapping[str, list[dict]]], tokens: Iterable[str], kind: str,
+          cut: dict | None) -> dict[str, list[dict]]:
+  """{token: its boxes} over `tokens`: the sequences' boxes pooled, each sample's 500 best by
+  score kept (cut, when given, gets {token: boxes left out}); a box of another token raises."""
   key = 'tracking_score' if kind == 'tracking' else 'detection_score'
-  results: dict[str, list[dict]] = {tok: [] for tok in all_sample_tokens}
+  results: dict[str, list[dict]] = {tok: [] for tok in tokens}
   for seq in per_sequence:
     for token, rows in seq.items():
       if token not in results:
@@ -140,7 +135,69 @@ def results_dict(per_sequence: Iterable[Mapping[str, list[dict]]], all_sample_to
     if cut is not None and len(rows) > MAX_BOXES_PER_SAMPLE:
       cut[token] = len(rows) - MAX_BOXES_PER_SAMPLE
     del rows[MAX_BOXES_PER_SAMPLE:]
-  return {'meta': dict(META if meta is None else meta), 'results': results}
+  return results
+
+
+def results_dict(per_sequence: Iterable[Mapping[str, list[dict]]], all_sample_tokens: Iterable[str],
+                 kind: str = 'tracking', meta: Mapping[str, bool] | None = None,
+                 cut: dict | None = None) -> dict:
+  """Pools sequences into the submission dict {'meta': ..., 'results': {token: [...]}}.
+
+  Every token of all_sample_tokens is present; a sample keeps its 500 best boxes by score
+  (nuScenes' limit); cut, when given, gets {token: boxes left out} of each sample that had
+  more. A token produced by a sequence but absent from all_sample_tokens raises ExportError.
+  """
+  return {'meta': dict(META if meta is None else meta),
+          'results': _pool(per_sequence, all_sample_tokens, kind, cut)}
+
+
+class ResultsWriter:
+  """A submission JSON written part by part: the same file as write_results(path,
+  results_dict(...)) of all parts at once, byte for byte, with only one part's boxes in memory.
+
+      with ResultsWriter(path, 'tracking') as w:
+        for per_sequence, tokens in parts:   # e.g. one scene batch each
+          w.add(per_sequence, tokens)
+
+  A part holds whole samples (every box of its tokens; a token in two parts raises ExportError).
+  The file is written as PATH.partial and renamed to PATH when the block ends without an error;
+  on an error the partial file is removed.
+  """
+
+  def __init__(self, path, kind: str = 'tracking', meta: Mapping[str, bool] | None = None):
+    if kind not in ('tracking', 'detection'):
+      raise ExportError(f"export kind must be 'tracking' or 'detection', got {kind!r}")
+    self.path, self.kind, self.meta = os.fspath(path), kind, dict(META if meta is None else meta)
+    self._file = None
+    self._tokens: set[str] = set()
+
+  def __enter__(self) -> 'ResultsWriter':
+    parent = os.path.dirname(self.path)
+    if parent:
+      os.makedirs(parent, exist_ok=True)
+    self._file = open(self.path + '.partial', 'w')
+    self._file.write('{"meta": ' + json.dumps(self.meta) + ', "results": {')
+    return self
+
+  def add(self, per_sequence: Iterable[Mapping[str, list[dict]]], tokens: Iterable[str],
+          cut: dict | None = None) -> None:
+    """Writes the samples `tokens` with the boxes of per_sequence (as results_dict's)."""
+    part = _pool(per_sequence, tokens, self.kind, cut)
+    again = self._tokens.intersection(part)
+    if again:
+      raise ExportError(f'sample token {sorted(again)[0]!r} was already written to {self.path}')
+    for token, rows in part.items():
+      self._file.write((', ' if self._tokens else '') + json.dumps(token) + ': '
+                       + json.dumps(rows))
+      self._tokens.add(token)
+
+  def __exit__(self, exc_type, exc, tb) -> None:
+    self._file.write('}}')
+    self._file.close()
+    if exc_type is None:
+      os.replace(self.path + '.partial', self.path)
+    else:
+      os.remove(self.path + '.partial')
 
 
 def write_results(path, results: dict) -> None:

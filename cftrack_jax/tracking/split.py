@@ -7,8 +7,10 @@ length T, the scenes are stacked [S, C, T] in groups of `scenes_per_batch` (the 
 padded with invalid copies), and each group is ONE call of the jitted, vmapped tracker
 (tracker.track_scenes in cfg.track.mode; one compilation for the whole split). `results_dicts`
 turns the outputs into nuScenes results, `lost_per_scene` counts what the fixed-size buffers
-could not hold. `cftrack track` (cftrack_jax/evaluation/track.py) is this with a detector, the
-run folder and its timing.
+could not hold. `SplitWriter`, as track_split's on_batch, exports each batch as it ends (the
+results JSON files and the recorded detections written part by part), so that memory holds one
+batch's outputs whatever the split's size. `cftrack track` (cftrack_jax/evaluation/track.py) is
+this with a detector, the run folder and its timing.
 
 Layers. This module is the tracking layer's (it reads data/ and writes nuscenes/ results, both
 below it); it never imports a detector (detections/, model/ through a detect_fn) nor anything
@@ -22,10 +24,14 @@ they are the dataset's, read with data/'s reader.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
+import gc
+import os
 import pathlib
 import time
 from typing import Any, Callable
+import zipfile
 
 import jax
 import numpy as np
@@ -71,10 +77,17 @@ def annotated_box_table(cfg, entries, t_max: int, nusc=None) -> dict[tuple[str, 
 
   Without the occlusion filter, and with O = the most boxes in any frame of the entries when
   that exceeds cfg.data.max_objs (so that none is cut; one O for a whole split, one compile).
-  Boxes only: no image is read. nusc: a loaded NuScenes (optional).
+  Boxes only: no image is read. nusc: a loaded NuScenes (optional; one loaded here is released
+  before the return: the tracker compiles and runs without the devkit's tables in memory).
   """
   if nusc is None:
-    nusc = nuscenes_reader.load_nuscenes(cfg.version, cfg.dataroot)
+    table = annotated_box_table(cfg, entries, t_max, nuscenes_reader.load_nuscenes(
+        cfg.version, cfg.dataroot))
+    # The devkit's NuScenes sits in a reference cycle (its explorer points back to it), which
+    # only the cycle collector frees: at nuScenes val size that is ~0.9 GB held through the
+    # compilation and the whole run unless collected now.
+    gc.collect()
+    return table
 
   def read(max_objs):
     opts = nuscenes_reader.ReaderOptions.from_config(cfg.data, occlusion_filter=False,
@@ -223,7 +236,8 @@ def scene_batch(groups, pad_to: int, first: int = 0,
 
 # ----------------------------------------------------------------------------- tracking
 def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int,
-                extras: Extras | list | None = None, track_cfg=None):
+                extras: Extras | list | None = None, track_cfg=None,
+                on_batch: Callable[[list, Any, types.Detections], None] | None = None):
   """Runs the tracker over a split, `scenes_per_batch` scenes per jitted call.
 
   Args:
@@ -232,13 +246,16 @@ def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int,
       recorded Detections to replay), or an `Extras` function (e.g. detections.gt.split_extras,
       the ground-truth detector's inputs); None: none.
     track_cfg: a camera_tracking.TrackConfig (default: from cfg.track).
+    on_batch: called with (scene groups, outputs, Detections) of each batch as it ends (e.g.
+      SplitWriter.add: the batch exported and dropped); the results list is then empty, so that
+      memory holds one batch's outputs whatever the split's size.
   Returns:
     ([(scene groups, outputs, Detections [S,C,T,K])], {'compile_s', 'track_s', 'batch_host_s',
-    'batch_host_hidden_s'}): the groups `light` (no images), the host time of reading and
-    making the scene batches and how much of it ran while the device tracked the previous batch
-    (a thread prefetches the next batch); outputs: tracker.track_scenes' in cfg.track.mode
-    (camera_tracking.FrameOutput [S,C,T,M] in camera mode, scene_tracking.WorldOutput [S,T,M]
-    in scene mode).
+    'batch_host_hidden_s', 'export_s'}): the groups `light` (no images), the host time of
+    reading and making the scene batches and how much of it ran while the device tracked the
+    previous batch (a thread prefetches the next batch), the time spent in on_batch; outputs:
+    tracker.track_scenes' in cfg.track.mode (camera_tracking.FrameOutput [S,C,T,M] in camera
+    mode, scene_tracking.WorldOutput [S,T,M] in scene mode).
   """
   if not isinstance(scenes, SplitScenes):
     scenes = SplitScenes.of(scenes, tuple(cfg.data.cameras))
@@ -261,7 +278,7 @@ def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int,
     light_groups = [[light(seq) for seq in g] for g in groups]
     return jax.device_put(batch), light_groups, time.perf_counter() - t0
 
-  host_s = wait_s = 0.0
+  host_s = wait_s = export_s = 0.0
   with concurrent.futures.ThreadPoolExecutor(1) as pool:
     pending = pool.submit(prepare, 0)
     for b in range(len(batches)):
@@ -280,9 +297,14 @@ def track_split(cfg, scenes, detect_fn, params, scenes_per_batch: int,
       _, (out, dets) = compiled(params, batch, track_cfg)
       out, dets = jax.device_get((out, dets))
       run_s += time.perf_counter() - t0
-      results.append((groups, out, dets))
+      if on_batch is None:
+        results.append((groups, out, dets))
+      else:
+        t0 = time.perf_counter()
+        on_batch(groups, out, dets)
+        export_s += time.perf_counter() - t0
   return results, dict(compile_s=compile_s, track_s=run_s, batch_host_s=host_s,
-                       batch_host_hidden_s=max(host_s - wait_s, 0.0))
+                       batch_host_hidden_s=max(host_s - wait_s, 0.0), export_s=export_s)
 
 
 # ----------------------------------------------------------------------------- export
@@ -296,10 +318,11 @@ def _as_frame_output(dets: types.Detections) -> camera_tracking.FrameOutput:
 
 
 def save_detections(path, batches) -> None:
-  """Writes the recorded Detections of each scene batch ([S,C,T,K] leaves) to one .npz."""
-  arrays = {f'{b}/{f.name}': np.asarray(getattr(dets, f.name))
-            for b, dets in enumerate(batches) for f in dataclasses.fields(types.Detections)}
-  np.savez_compressed(path, **arrays)
+  """Writes the recorded Detections of each scene batch ([S,C,T,K] leaves) to one .npz
+  (members b/field, compressed)."""
+  with _DetectionsFile(path) as out:
+    for b, dets in enumerate(batches):
+      out.add(b, dets)
 
 
 def load_detections(path) -> list[types.Detections]:
@@ -312,6 +335,31 @@ def load_detections(path) -> list[types.Detections]:
   return [types.Detections(**by_batch[b]) for b in sorted(by_batch)]
 
 
+def _padded_tokens(seq: pipeline.SequenceData) -> list[str | None]:
+  return seq.sample_tokens + [None] * (seq.frames.valid.shape[0] - seq.num_frames)
+
+
+def batch_boxes(groups, out, dets, kinds=('tracking', 'detection')) -> dict[str, list[dict]]:
+  """{kind: [{sample token: boxes}, one per sequence]} of one tracked scene batch (its
+  groups, outputs and Detections, as track_split's results hold them)."""
+  world = isinstance(out, scene_tracking.WorldOutput)
+  per_kind = {k: [] for k in kinds}
+  for s, group in enumerate(groups):
+    if world and 'tracking' in kinds:   # one box per object and sample, global already
+      per_kind['tracking'].append(export.world_sequence_boxes(
+          jax.tree.map(lambda x, s=s: x[s], out), _padded_tokens(group[0]), 'tracking'))
+    for c, seq in enumerate(group):
+      pick = lambda x, s=s, c=c: x[s, c]
+      sources = {'detection': _as_frame_output(jax.tree.map(pick, dets))}
+      if not world:
+        sources['tracking'] = jax.tree.map(pick, out)
+      for kind in set(kinds) & set(sources):
+        per_kind[kind].append(export.sequence_boxes(
+            sources[kind], seq.frames.cam_to_ego, seq.frames.ego_to_global,
+            _padded_tokens(seq), kind))
+  return per_kind
+
+
 def results_dicts(results, seqs, kinds=('tracking', 'detection'), cut: dict | None = None
                   ) -> dict[str, dict]:
   """{kind: the nuScenes results dict} of a tracked split (track_split's results), in memory:
@@ -320,23 +368,9 @@ def results_dicts(results, seqs, kinds=('tracking', 'detection'), cut: dict | No
   a sample}}."""
   all_tokens = dict.fromkeys(tok for s in seqs for tok in s.sample_tokens)
   per_kind = {k: [] for k in kinds}
-  padded_tokens = lambda seq: seq.sample_tokens + [None] * (seq.frames.valid.shape[0]
-                                                            - seq.num_frames)
   for groups, out, dets in results:
-    world = isinstance(out, scene_tracking.WorldOutput)
-    for s, group in enumerate(groups):
-      if world and 'tracking' in kinds:   # one box per object and sample, global already
-        per_kind['tracking'].append(export.world_sequence_boxes(
-            jax.tree.map(lambda x, s=s: x[s], out), padded_tokens(group[0]), 'tracking'))
-      for c, seq in enumerate(group):
-        pick = lambda x, s=s, c=c: x[s, c]
-        sources = {'detection': _as_frame_output(jax.tree.map(pick, dets))}
-        if not world:
-          sources['tracking'] = jax.tree.map(pick, out)
-        for kind in set(kinds) & set(sources):
-          per_kind[kind].append(export.sequence_boxes(
-              sources[kind], seq.frames.cam_to_ego, seq.frames.ego_to_global,
-              padded_tokens(seq), kind))
+    for kind, boxes in batch_boxes(groups, out, dets, kinds).items():
+      per_kind[kind] += boxes
   if cut is not None:
     cut.update({kind: {} for kind in kinds})
   return {kind: export.results_dict(per_kind[kind], all_tokens, kind,
@@ -350,6 +384,81 @@ def write_results(results, seqs, out_dir, kinds=('tracking', 'detection'),
   cut: as results_dicts'."""
   for kind, content in results_dicts(results, seqs, kinds, cut).items():
     export.write_results(pathlib.Path(out_dir) / f'{kind}_results.json', content)
+
+
+class SplitWriter:
+  """A tracked split written batch by batch, as track_split's on_batch: memory holds one
+  batch's boxes, not the split's.
+
+      with SplitWriter(out_dir, radar=True) as w:
+        track_split(..., on_batch=w.add)
+      w.lost_per_scene, w.frames, w.sequences, w.padded_frames
+
+  Writes R/tracking_results.json and R/detection_results.json (write_results' files, byte for
+  byte, for batches in the split's order) and R/detections.npz (save_detections' arrays), each
+  under a temporary name until the block ends without an error (on an error none is left).
+  Counts per scene what the buffers and the export lost (lost_per_scene's; radar: the
+  detector reads radar points) and the frames.
+  """
+
+  def __init__(self, out_dir, kinds=('tracking', 'detection'), radar: bool = True):
+    self.out_dir, self.kinds, self.radar = pathlib.Path(out_dir), tuple(kinds), radar
+    self.lost_per_scene: dict[str, dict[str, int]] = {}
+    self.frames = self.sequences = self.padded_frames = self._batches = 0
+    self._stack = contextlib.ExitStack()
+
+  def __enter__(self) -> 'SplitWriter':
+    with contextlib.ExitStack() as stack:
+      self._writers = {kind: stack.enter_context(export.ResultsWriter(
+          self.out_dir / f'{kind}_results.json', kind)) for kind in self.kinds}
+      self._detections = stack.enter_context(_DetectionsFile(self.out_dir / 'detections.npz'))
+      self._stack = stack.pop_all()
+    return self
+
+  def add(self, groups, out, dets: types.Detections) -> None:
+    """Exports one tracked batch (track_split's on_batch)."""
+    tokens = list(dict.fromkeys(t for group in groups for seq in group for t in seq.sample_tokens))
+    cut = {}
+    for kind, boxes in batch_boxes(groups, out, dets, self.kinds).items():
+      cut[kind] = {}
+      self._writers[kind].add(boxes, tokens, cut=cut[kind])
+    self._detections.add(self._batches, dets)
+    self._batches += 1
+    self.lost_per_scene.update(lost_per_scene([(groups, out, dets)], cut, self.radar))
+    seqs = [seq for group in groups for seq in group]
+    self.frames += sum(s.num_frames for s in seqs)
+    self.sequences += len(seqs)
+    self.padded_frames += int(np.prod(np.shape(dets.valid)[:3]))
+
+  def __exit__(self, *exc) -> None:
+    self._stack.__exit__(*exc)
+
+
+class _DetectionsFile:
+  """save_detections' .npz written batch by batch (members b/field.npy, compressed), as
+  PATH.partial until the block ends without an error."""
+
+  def __init__(self, path):
+    self.path = pathlib.Path(path)
+    self._partial = self.path.with_name(self.path.name + '.partial')
+
+  def __enter__(self) -> '_DetectionsFile':
+    self._zip = zipfile.ZipFile(self._partial, 'w', compression=zipfile.ZIP_DEFLATED,
+                                allowZip64=True)
+    return self
+
+  def add(self, b: int, dets: types.Detections) -> None:
+    for f in dataclasses.fields(types.Detections):
+      with self._zip.open(f'{b}/{f.name}.npy', 'w', force_zip64=True) as member:
+        np.lib.format.write_array(member, np.asarray(getattr(dets, f.name)),
+                                  allow_pickle=False)
+
+  def __exit__(self, exc_type, exc, tb) -> None:
+    self._zip.close()
+    if exc_type is None:
+      os.replace(self._partial, self.path)
+    else:
+      self._partial.unlink()
 
 
 # ----------------------------------------------------------------------------- capacities

@@ -29,6 +29,7 @@ from pyquaternion import Quaternion
 import pytest
 
 from cftrack_jax.cli import main as cli_main
+from cftrack_jax.data import pipeline
 from cftrack_jax.data import synth
 from cftrack_jax.data.synth import radar as synth_radar
 from cftrack_jax.data.synth import render
@@ -411,7 +412,12 @@ def test_demo_preset_is_nearer_sparser_with_a_radar_that_sees_more(tmp_path):
   assert clutter['demo'] < 0.5 * clutter['default']
   # The CLI's --preset writes the same dataset as the API, and a different one from the default.
   assert cli_main(['synth', '--out', str(tmp_path / 'cli'), '--scenes', '2',
-                   '--samples-per-scene', '3', '--preset', 'demo']) == 0
+                   '--samples-per-scene', '3', '--preset', 'demo', '--split', 'heldout']) == 0
+  # --split: every scene in one custom split (beyond 10 scenes the only way to select those
+  # that mini_train and mini_val do not name); the dataset itself is the API's.
+  splits = json.loads((tmp_path / 'cli' / 'v1.0-mini' / 'splits.json').read_text())
+  assert splits == {'heldout': synth.scene_names(2)}
+  assert pipeline.split_scenes('heldout', tmp_path / 'cli', 'v1.0-mini') == set(splits['heldout'])
   synth.write_dataset(tmp_path / 'api', scenes=2, samples_per_scene=3, preset='demo')
   synth.write_dataset(tmp_path / 'def', scenes=2, samples_per_scene=3)
   table = pathlib.Path('v1.0-mini') / 'sample_annotation.json'

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import json
 
+import jax
 import ml_collections
+import numpy as np
 import pytest
 
 from cftrack_jax.configs import synthetic_small
@@ -106,9 +108,23 @@ def test_last_batch_padded_with_invalid_scenes(synth_root, synth_nusc, gt_cache,
       # (none when the prefetching thread gets no core): benchmarks measure that, not tests.
       assert timing['batch_host_s'] > 0
       assert 0 <= timing['batch_host_hidden_s'] <= timing['batch_host_s']
-    split_lib.write_results(results, seqs, tmp_path / str(spb))
+    cut = {}
+    split_lib.write_results(results, seqs, tmp_path / str(spb), cut=cut)
     texts.append({k: (tmp_path / str(spb) / f'{k}_results.json').read_text()
                   for k in ('tracking', 'detection')})
+    # `cftrack track` exports batch by batch (SplitWriter as track_split's on_batch): the same
+    # files, byte for byte, the same recorded detections and losses.
+    with split_lib.SplitWriter(tmp_path / f'streamed{spb}', radar=False) as written:
+      for batch in results:
+        written.add(*batch)
+    for k, text in texts[-1].items():
+      assert (tmp_path / f'streamed{spb}' / f'{k}_results.json').read_text() == text
+    recorded = split_lib.load_detections(tmp_path / f'streamed{spb}' / 'detections.npz')
+    for (_, _, dets), back in zip(results, recorded, strict=True):
+      for a, b in zip(jax.tree.leaves(dets), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert written.lost_per_scene == split_lib.lost_per_scene(results, cut, radar=False)
+    assert written.frames == sum(s.num_frames for s in seqs) and written.sequences == len(seqs)
   assert texts[0] == texts[1]
 
 
@@ -134,3 +150,24 @@ def test_failed_track_leaves_no_output(synth_root, gt_cache, tmp_path):
   with pytest.raises(ValueError):
     track_lib.track(cfg, tmp_path / 'out', detections='gt', noise='center_px=-1', split=SPLIT)
   assert not (tmp_path / 'out').exists()
+
+
+def test_track_failing_midway_leaves_no_partial_file(synth_root, gt_cache, tmp_path,
+                                                     monkeypatch):
+  """An error after the first scene batch was exported: no results file, no partial one, and
+  the earlier run's files in an existing folder as they were."""
+  cfg = _config(synth_root, gt_cache)
+  out = tmp_path / 'out'
+  out.mkdir()
+  (out / 'tracking_results.json').write_text('earlier')
+  add = split_lib.SplitWriter.add
+
+  def add_then_fail(self, *batch):
+    add(self, *batch)
+    raise RuntimeError('killed')
+
+  monkeypatch.setattr(split_lib.SplitWriter, 'add', add_then_fail)
+  with pytest.raises(RuntimeError, match='killed'):
+    track_lib.track(cfg, out, detections='gt', split=SPLIT)
+  assert [p.name for p in out.iterdir()] == ['tracking_results.json']
+  assert (out / 'tracking_results.json').read_text() == 'earlier'

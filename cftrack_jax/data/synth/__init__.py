@@ -242,6 +242,16 @@ def write_dataset(out, scenes: int = 10, samples_per_scene: int = 20, cameras=('
   return _Writer(out, cameras, seed, preset).write(scenes, samples_per_scene, length_spread)
 
 
+def write_custom_split(root, name: str) -> int:
+  """Every scene of the dataset at `root` as the custom split `name` of root/v1.0-mini/
+  splits.json (the devkit's custom splits: `cftrack track/eval --split NAME`, beyond the 10
+  scenes that mini_train and mini_val name); returns the number of samples."""
+  tables = pathlib.Path(root) / VERSION
+  scenes = json.loads((tables / 'scene.json').read_text())
+  (tables / 'splits.json').write_text(json.dumps({name: [s['name'] for s in scenes]}) + '\n')
+  return sum(s['nbr_samples'] for s in scenes)
+
+
 class _Writer:
   """Accumulates the 13 tables while writing the sensor files of each scene."""
 
@@ -431,6 +441,8 @@ def run(args) -> int:
   try:
     writer = _Writer(args.out, tuple(args.cameras), args.seed, args.preset)
     out = writer.write(args.scenes, args.samples_per_scene, args.length_spread)
+    if args.split:
+      write_custom_split(out, args.split)
   except ValueError as e:
     print(f'cftrack synth: {e}')
     return 2
@@ -442,5 +454,6 @@ def run(args) -> int:
         f'{s["samples"]} samples, {s["annotations"]} annotations, {s["radar_points"]} key-frame '
         f'radar points ({kept:.0%} pass the default filters) in {s["sweeps"]} radar sweeps, '
         f'cameras {",".join(args.cameras)}, world preset {args.preset} -> {out} '
-        f'({time.time() - start:.1f} s)')
+        f'({time.time() - start:.1f} s)' + (f'; every scene in the custom split {args.split!r}'
+                                             if args.split else ''))
   return 0

@@ -1,0 +1,19 @@
+"""`cftrack study heldout`'s settings (studies/heldout.py): trained detectors on held-out worlds."""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  # One synthetic world per seed (the demo's world is seed 0: these are held out from it), each
+  # with every scene in the custom split 'heldout'; the spread is over these worlds.
+  c.seeds = (1, 2, 3)
+  c.scenes = 12                     # per world (the demo world's mini_val: 2 scenes)
+  c.samples_per_scene = 20          # key frames per scene, as the demo's world
+  c.preset = 'demo'                 # the world the demo's reference was trained on
+  c.cameras = ('CAM_FRONT',)        # the channels written and tracked
+  c.mode = ''                       # cfg.track.mode for tracking ('': the checkpoint's own)
+  # Checkpoints (their --checkpoint NAME) whose recorded detections are also replayed with
+  # each association variant (`cftrack eval --ablation association`); () = none, ('all',) every.
+  c.ablation = ('all',)
+  return c
