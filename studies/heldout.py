@@ -116,8 +116,18 @@ def summarize(rows: dict, names, seeds) -> dict:
     if with_ablation:
       entry['ablation'] = {v: {k: spread([a[v][k] for a in with_ablation])
                                for k in ablation_lib.COLUMNS} for v in with_ablation[0]}
+      # Paired: each variant against the first (pixel) on the same world's detections, whose
+      # differences spread far less than the worlds themselves do.
+      base = next(iter(with_ablation[0]))
+      entry['ablation_delta'] = {v: {k: spread([_minus(a[v][k], a[base][k])
+                                                for a in with_ablation])
+                                     for k in ablation_lib.COLUMNS} for v in with_ablation[0]}
     out[name] = entry
   return out
+
+
+def _minus(a, b):
+  return None if a is None or b is None else a - b
 
 
 def _cell(s: dict, key: str) -> str:
@@ -145,9 +155,14 @@ def markdown(summary: dict, c) -> str:
   for name, e in summary.items():
     if 'ablation' in e:
       cols = ('amota', 'mota', 'recall', 'ids', 'frag')
-      lines += ['', f'Association ablation, {name}\'s recorded detections:', '',
-                summary_lib.markdown_table(('association',) + cols, [
-                    [v] + [_cell(a[k], k) for k in cols] for v, a in e['ablation'].items()])]
+      delta = e['ablation_delta']
+      base = next(iter(delta))
+      lines += ['', f'Association ablation, {name}\'s recorded detections (d: the paired '
+                f'difference to {base} on the same world):', '',
+                summary_lib.markdown_table(('association',) + cols + ('d amota', 'd ids'), [
+                    [v] + [_cell(a[k], k) for k in cols]
+                    + [_cell(delta[v]['amota'], 'amota'), _cell(delta[v]['ids'], 'ids')]
+                    for v, a in e['ablation'].items()])]
   return '\n'.join(lines) + '\n'
 
 

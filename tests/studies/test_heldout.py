@@ -34,8 +34,8 @@ def test_summary_is_the_mean_and_sample_spread_over_worlds():
     for name, shift in (('a', 0.0), ('b', 0.1)):
       row = {k: base + shift for k in metrics}
       row['per_class_ap'] = {'car': base, 'bus': 2 * base}
-      row['ablation'] = {v: {k: base + shift for k in heldout.ablation_lib.COLUMNS}
-                         for v in ('pixel', 'full')}
+      row['ablation'] = {v: {k: base + shift + (0.01 * seed if v == 'full' else 0.0)
+                             for k in heldout.ablation_lib.COLUMNS} for v in ('pixel', 'full')}
       rows[f'{name}/{seed}'] = row
   rows['b/3']['mate'] = None                     # the devkit's NaN, as metrics.json holds it
   s = heldout.summarize(rows, ['a', 'b'], (1, 2, 3))
@@ -45,7 +45,11 @@ def test_summary_is_the_mean_and_sample_spread_over_worlds():
   assert s['b']['mate'] == dict(mean=pytest.approx(0.25), std=pytest.approx(np.std([.2, .3],
                                                                                   ddof=1)), n=2)
   assert s['a']['per_class_ap']['bus']['mean'] == pytest.approx(0.6)
-  assert s['b']['ablation']['full']['ids']['mean'] == pytest.approx(0.4)
+  assert s['b']['ablation']['full']['ids']['mean'] == pytest.approx(0.42)
+  # The paired difference to the first variant: 0.01, 0.02, 0.03 on the three worlds.
+  assert s['b']['ablation_delta']['full']['amota']['mean'] == pytest.approx(0.02)
+  assert s['b']['ablation_delta']['full']['amota']['std'] == pytest.approx(0.01)
+  assert s['b']['ablation_delta']['pixel']['ids'] == dict(mean=0.0, std=0.0, n=3)
   assert heldout.summarize(rows, ['a'], (1,))['a']['map'] == dict(mean=0.1, std=0.0, n=1)
   text = heldout.markdown(s, heldout_config.get_config())
   assert '3 held-out worlds' in text and '| a | 0.300 ± 0.265 |' in text
