@@ -14,9 +14,10 @@ each checkpoint (a `cftrack train` run folder) and world runs what a user runs:
 
 and keeps each (checkpoint, world)'s devkit metrics in W/heldout.json (a rerun computes only the
 rows it lacks). The summary, W/heldout.md and the JSON's 'summary', gives every metric as the
-mean and the sample standard deviation over the worlds, the per-class AP, and for the
+mean and the sample standard deviation over the worlds, the paired world-by-world difference
+of each checkpoint to config.baseline (default the first), the per-class AP, and for the
 checkpoints of config.ablation the association variants on the network's own recorded
-detections (cftrack_jax/evaluation/ablation.py). The worlds' caches sit in W/cache-WORLD.
+detections (cftrack_jax/evaluation/ablation.py), with their paired difference to the first. The worlds' caches sit in W/cache-WORLD.
 """
 
 from __future__ import annotations
@@ -101,9 +102,11 @@ def spread(values) -> dict:
               n=int(len(v)))
 
 
-def summarize(rows: dict, names, seeds) -> dict:
-  """{name: {metric: spread, 'per_class_ap': {cls: spread}, 'ablation': {variant: {metric:
-  spread}}}} over the worlds of `seeds`."""
+def summarize(rows: dict, names, seeds, baseline: str = '') -> dict:
+  """{name: {metric: spread, 'per_class_ap': {cls: spread}, 'delta': {metric: spread of the
+  world-by-world difference to the first name}, 'ablation' and 'ablation_delta': {variant:
+  {metric: spread}}}} over the worlds of `seeds`; baseline: the name the differences are to
+  ('': the first)."""
   out = {}
   for name in names:
     got = [rows[f'{name}/{s}'] for s in seeds if f'{name}/{s}' in rows]
@@ -123,6 +126,13 @@ def summarize(rows: dict, names, seeds) -> dict:
                                                 for a in with_ablation])
                                      for k in ablation_lib.COLUMNS} for v in with_ablation[0]}
     out[name] = entry
+  first = baseline or next(iter(out), None)
+  if first and first not in out:
+    raise ValueError(f'baseline {first!r} is not one of the checkpoints {sorted(out)}')
+  for name, entry in out.items():   # paired: each checkpoint against the first, world by world
+    both = [s for s in seeds if f'{name}/{s}' in rows and f'{first}/{s}' in rows]
+    entry['delta'] = {k: spread([_minus(rows[f'{name}/{s}'][k], rows[f'{first}/{s}'][k])
+                                 for s in both]) for k in DETECTION + TRACKING}
   return out
 
 
@@ -138,7 +148,7 @@ def _cell(s: dict, key: str) -> str:
   return f'{s["mean"]:.3f} ± {s["std"]:.3f}'
 
 
-def markdown(summary: dict, c) -> str:
+def markdown(summary: dict, c, baseline: str = '') -> str:
   """The summary as markdown tables (mean ± std over the worlds)."""
   n = max((e['map']['n'] for e in summary.values()), default=0)
   lines = [f'{n} held-out worlds ({c.preset} preset, {c.scenes} scenes x {c.samples_per_scene} '
@@ -147,6 +157,13 @@ def markdown(summary: dict, c) -> str:
   lines.append(summary_lib.markdown_table(
       ('checkpoint',) + keys, [[name] + [_cell(e[k], k) for k in keys]
                                for name, e in summary.items()]))
+  if len(summary) > 1:
+    first = baseline or next(iter(summary))
+    dkeys = ('map', 'nds', 'amota', 'mota', 'recall', 'ids')
+    lines += ['', f'Paired differences to {first} on the same worlds:', '',
+              summary_lib.markdown_table(('checkpoint',) + tuple(f'd {k}' for k in dkeys), [
+                  [name] + [_cell(e['delta'][k], k) for k in dkeys]
+                  for name, e in summary.items() if name != first])]
   classes = next(iter(summary.values()))['per_class_ap'] if summary else {}
   lines += ['', 'Per-class AP:', '', summary_lib.markdown_table(
       ('checkpoint',) + tuple(classes), [[name] + [f'{e["per_class_ap"][k]["mean"]:.3f}'
@@ -170,6 +187,9 @@ def run(args: argparse.Namespace) -> int:
   c = study_configs.load(args)
   try:
     runs = checkpoints(args.checkpoint)
+    if c.baseline and c.baseline not in runs:
+      raise ValueError(f'--config.baseline={c.baseline}: not one of the --checkpoint names '
+                       f'{list(runs)}')
   except ValueError as e:
     print(f'cftrack study heldout: error: {e}')
     return 2
@@ -192,9 +212,9 @@ def run(args: argparse.Namespace) -> int:
       path.write_text(json.dumps(dict(rows=rows), indent=1) + '\n')
       print(f'[heldout] {key}: ' + json.dumps({k: rows[key][k] for k in ('map', 'amota', 'ids')}),
             flush=True)
-  summary = summarize(rows, runs, seeds)
+  summary = summarize(rows, runs, seeds, c.baseline)
   path.write_text(json.dumps(dict(rows=rows, summary=summary), indent=1) + '\n')
-  text = markdown(summary, c)
+  text = markdown(summary, c, c.baseline)
   (work / 'heldout.md').write_text(text)
   print(text)
   return 0

@@ -16,4 +16,6 @@ def get_config() -> ml_collections.ConfigDict:
   # Checkpoints (their --checkpoint NAME) whose recorded detections are also replayed with
   # each association variant (`cftrack eval --ablation association`); () = none, ('all',) every.
   c.ablation = ('all',)
+  # The checkpoint the paired differences are to ('': the first --checkpoint).
+  c.baseline = ''
   return c

@@ -50,10 +50,17 @@ def test_summary_is_the_mean_and_sample_spread_over_worlds():
   assert s['b']['ablation_delta']['full']['amota']['mean'] == pytest.approx(0.02)
   assert s['b']['ablation_delta']['full']['amota']['std'] == pytest.approx(0.01)
   assert s['b']['ablation_delta']['pixel']['ids'] == dict(mean=0.0, std=0.0, n=3)
+  assert s['b']['delta']['amota'] == dict(mean=pytest.approx(0.1), std=pytest.approx(0.0), n=3)
+  assert s['b']['delta']['mate']['n'] == 2 and s['a']['delta']['map']['mean'] == 0.0
+  assert heldout.summarize(rows, ['a', 'b'], (1, 2, 3), 'b')['a']['delta']['amota']['mean'] == \
+      pytest.approx(-0.1)
+  with pytest.raises(ValueError, match="baseline 'c'"):
+    heldout.summarize(rows, ['a', 'b'], (1, 2, 3), 'c')
   assert heldout.summarize(rows, ['a'], (1,))['a']['map'] == dict(mean=0.1, std=0.0, n=1)
   text = heldout.markdown(s, heldout_config.get_config())
   assert '3 held-out worlds' in text and '| a | 0.300 ± 0.265 |' in text
   assert "Association ablation, b's recorded detections" in text
+  assert 'Paired differences to a' in text and '| b | 0.100 ± 0.000 |' in text
 
 
 @pytest.mark.slow
