@@ -98,7 +98,7 @@ def association_rows(quick: bool, reps: int) -> dict:
   out = track_bench.bench_association(frames=4 if quick else 64, repeats=reps)
   methods = {'streamed': 'association_streamed_ms', 'sequential': 'association_sequential_ms',
              'rounds': 'association_rounds_ms'}
-  out['association_auto_method'] = association._greedy_method('auto')  # pylint: disable=protected-access
+  out['association_auto_method'] = association.greedy_method('auto')
   out['association_fastest'] = min(methods, key=lambda m: out[methods[m]])
   return out
 

@@ -2,7 +2,7 @@
 
     cftrack study heldout --workdir W --checkpoint NAME=RUN [--checkpoint NAME2=RUN2 ...]
         [--config.seeds=1,2,3] [--config.scenes=12] [--config.cameras=CAM_FRONT,...]
-        [--config.mode=scene] [--config.ablation=NAME]
+        [--config.mode=scene] [--config.overrides=track.num_slots=256] [--config.ablation=NAME]
 
 The demo world's mini_val (two scenes) is too small to tell detectors or association variants
 apart. This writes one world per seed (`cftrack synth --preset P --scenes N --seed S --split
@@ -81,6 +81,7 @@ def score(c, run: str, data: pathlib.Path, out: pathlib.Path, ablation: bool, nu
                f'--config.data.cameras={",".join(c.cameras)}']
   if c.mode:
     overrides.append(f'--config.track.mode={c.mode}')
+  overrides += [f'--config.{o}' for o in c.overrides]
   cfg = track_lib.run_config(run, None, overrides, str(data), VERSION)
   timing = track_lib.track(cfg, out, checkpoint=run, split=SPLIT, nusc=nusc)
   m = evaluate.evaluate(out, data, VERSION, SPLIT, nusc=nusc, render=False)

@@ -330,7 +330,9 @@ def greedy_associate(dets: types.Detections, tracks: types.TrackState, alpha, be
   return _batch_native(batched)(detection_inputs(dets), track_inputs(tracks, dt), traced)
 
 
-def _greedy_method(method: str) -> str:
+def greedy_method(method: str = 'auto') -> str:
+  """The greedy matcher greedy_match runs for `method`: 'auto' is 'sequential' on the CPU and
+  'rounds' on accelerators; 'rounds' and 'sequential' are themselves; anything else raises."""
   if method == 'auto':
     return 'sequential' if jax.default_backend() == 'cpu' else 'rounds'
   if method not in ('rounds', 'sequential'):
@@ -346,7 +348,7 @@ def greedy_match(costs: Costs, method: str = 'auto') -> jax.Array:
   narrow steps win (benchmarks/track.py), rounds on accelerators, where every while-loop
   iteration costs a round trip to the host. Both give the same matches.
   """
-  if _greedy_method(method) == 'rounds':
+  if greedy_method(method) == 'rounds':
     return _greedy_rounds(costs.cost, costs.allowed)
   return greedy_match_sequential(costs)
 
@@ -462,7 +464,7 @@ def associate(dets: types.Detections, tracks: types.TrackState, alpha, beta, del
               dt=0.0, max_cost=None) -> tuple[jax.Array, jax.Array]:
   """Hard association of one frame: (row_to_col [K] i32, col_to_row [M] i32), -1 = unmatched."""
   kw = dict(gate=gate, radius=radius, dt=dt, max_cost=max_cost)
-  if matcher == 'greedy' and _greedy_method('auto') == 'sequential':
+  if matcher == 'greedy' and greedy_method('auto') == 'sequential':
     r2c = greedy_associate(dets, tracks, alpha, beta, delta, **kw)
   else:
     costs = pairwise_costs(dets, tracks, alpha, beta, delta, **kw)

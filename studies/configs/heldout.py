@@ -13,6 +13,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.preset = 'demo'                 # the world the demo's reference was trained on
   c.cameras = ('CAM_FRONT',)        # the channels written and tracked
   c.mode = ''                       # cfg.track.mode for tracking ('': the checkpoint's own)
+  # key=value overrides of each checkpoint's config for tracking (e.g. scene mode's pool:
+  # track.num_slots=256,track.max_age=6; the demo's config sizes its pool for one camera).
+  c.overrides = ()
   # Checkpoints (their --checkpoint NAME) whose recorded detections are also replayed with
   # each association variant (`cftrack eval --ablation association`); () = none, ('all',) every.
   c.ablation = ('all',)

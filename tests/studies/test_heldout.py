@@ -73,10 +73,15 @@ def test_the_reference_on_one_small_heldout_world(tmp_path):
   args = argparse.Namespace(
       config='studies/configs/heldout.py', workdir=str(tmp_path / 'w'),
       checkpoint=[f'ref={run_dir}'],
-      overrides=['--config.seeds=1', '--config.scenes=2', '--config.samples_per_scene=4'])
+      overrides=['--config.seeds=1', '--config.scenes=2', '--config.samples_per_scene=4',
+                 '--config.overrides=track.num_slots=40,track.max_age=3'])
   assert heldout.run(args) == 0
   out = json.loads((tmp_path / 'w' / 'heldout.json').read_text())
   row = out['rows']['ref/1']
   assert 0 < row['map'] <= 1 and set(row['ablation']) == set(heldout.ablation_lib.VARIANTS)
   assert out['summary']['ref']['map']['n'] == 1
+  run = json.loads((tmp_path / 'w' / 'ref' / heldout.world_name(
+      config_util.apply_overrides(heldout_config.get_config(), args.overrides), 1) / 'run.json'
+                    ).read_text())
+  assert run['config']['track']['num_slots'] == 40 and run['config']['track']['max_age'] == 3
   assert (tmp_path / 'w' / 'heldout.md').read_text().startswith('1 held-out worlds')

@@ -256,3 +256,13 @@ def test_soft_match_log_is_the_log_of_the_probabilities(method):
   # Far below float32's smallest probability the log stays finite (a loss keeps its gradient).
   far = association.soft_match(c, 1e-3, 400.0, method=method, log=True)
   assert np.all(np.isfinite(np.asarray(far)[np.asarray(d.valid)]))
+
+
+def test_greedy_method_names_what_auto_runs():
+  """'auto' is the narrow sequential loop on the CPU (rounds on accelerators); the bench device
+  command records it beside the measured methods."""
+  assert association.greedy_method() == 'sequential'   # the suite runs on the CPU
+  assert association.greedy_method('rounds') == 'rounds'
+  with pytest.raises(ValueError, match="greedy method must be 'auto', 'rounds' or 'sequential', "
+                     "got 'fast'"):
+    association.greedy_method('fast')
