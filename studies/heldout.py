@@ -154,13 +154,13 @@ def markdown(summary: dict, c, baseline: str = '') -> str:
   n = max((e['map']['n'] for e in summary.values()), default=0)
   lines = [f'{n} held-out worlds ({c.preset} preset, {c.scenes} scenes x {c.samples_per_scene} '
            f'key frames, {",".join(c.cameras)}, split {SPLIT!r}); mean ± std over the worlds.', '']
-  keys = ('map', 'nds', 'mate', 'amota', 'mota', 'recall', 'ids')
+  keys = ('map', 'nds', 'mate', 'mave', 'amota', 'mota', 'recall', 'ids')
   lines.append(summary_lib.markdown_table(
       ('checkpoint',) + keys, [[name] + [_cell(e[k], k) for k in keys]
                                for name, e in summary.items()]))
   if len(summary) > 1:
     first = baseline or next(iter(summary))
-    dkeys = ('map', 'nds', 'amota', 'mota', 'recall', 'ids')
+    dkeys = ('map', 'nds', 'mate', 'mave', 'amota', 'mota', 'recall', 'ids')
     lines += ['', f'Paired differences to {first} on the same worlds:', '',
               summary_lib.markdown_table(('checkpoint',) + tuple(f'd {k}' for k in dkeys), [
                   [name] + [_cell(e['delta'][k], k) for k in dkeys]
