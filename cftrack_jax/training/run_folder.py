@@ -14,10 +14,10 @@ renamed into place; a failure or Ctrl-C removes the partial folder.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 import os
 import pathlib
 import shutil
-from collections.abc import Callable, Mapping
 
 import jax
 

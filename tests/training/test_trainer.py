@@ -374,7 +374,7 @@ def test_cftrack_training_counts_boxes_beyond_max_objs(small_cfg_factory, tmp_pa
   assert all(r['lost_boxes'] > 0 and r['lost_radar_points'] == 0 for r in records.values())
   err = capsys.readouterr().err
   total = sum(r['lost_boxes'] for r in records.values())
-  assert (f'lost_boxes in step 1: ground-truth boxes beyond cfg.data.max_objs=2 per image, '
+  assert ('lost_boxes in step 1: ground-truth boxes beyond cfg.data.max_objs=2 per image, '
           'not trained on: raise cfg.data.max_objs' in err), err
   assert f'[train] warning: in steps 1-2: {total} lost_boxes (' in err
   assert 'max_pc' not in err                # 0 radar points lost: logged, not warned about
