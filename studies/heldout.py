@@ -17,7 +17,8 @@ rows it lacks). The summary, W/heldout.md and the JSON's 'summary', gives every 
 mean and the sample standard deviation over the worlds, the paired world-by-world difference
 of each checkpoint to config.baseline (default the first), the per-class AP, and for the
 checkpoints of config.ablation the association variants on the network's own recorded
-detections (cftrack_jax/evaluation/ablation.py), with their paired difference to the first. The worlds' caches sit in W/cache-WORLD.
+detections (cftrack_jax/evaluation/ablation.py), with their paired difference to the first.
+The worlds' caches sit in W/cache-WORLD.
 """
 
 from __future__ import annotations
