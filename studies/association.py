@@ -53,9 +53,9 @@ from cftrack_jax.detections import gt as gt_detections
 from cftrack_jax.evaluation import ablation
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.tracking import camera as camera_tracking
-from studies import configs as study_configs
 from cftrack_jax.tracking import split as split_lib
 from cftrack_jax.tracking import tracker
+from studies import configs as study_configs
 from studies import learn_association
 
 REPORTED = ('amota', 'mota', 'ids', 'recall')   # the study's columns, means over seeds

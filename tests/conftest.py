@@ -24,6 +24,13 @@ defaulting to ../shared/fixtures/ beside the checkout (tests/helpers/worlds.py).
 worlds (`synth_root`: CAM_FRONT, the default preset; `dense_root`: six cameras, the dense preset,
 over 100 evaluable objects in a sample) are written once per machine into .pytest_cache (shared
 between xdist workers through a file lock) and reused while the generator's source is unchanged.
+
+Compilations: XLA's compiled programs are kept in JAX's persistent compilation cache,
+.pytest_cache/jax (or $JAX_COMPILATION_CACHE_DIR), shared by the xdist workers and by the
+subprocesses the tests start: many tests compile the same network, step or tracker at the same
+shapes through functions jitted afresh, and compilation dominates the suite's time on the CPU.
+The cache is keyed by the program, the flags and the jax version; it holds at most
+CACHE_MAX_BYTES (least recently used entries go first; `filelock` serialises the workers).
 """
 
 from __future__ import annotations
@@ -39,6 +46,26 @@ from tests.helpers import results
 from tests.helpers import worlds
 
 ROOT = worlds.ROOT
+CACHE_MAX_BYTES = 4 << 30
+
+
+def _compilation_cache() -> None:
+  """JAX's persistent compilation cache for this session and its subprocesses (the environment
+  variables reach `python -m cftrack_jax.cli ...`; the config update, a jax imported already)."""
+  settings = {'JAX_COMPILATION_CACHE_DIR': str(ROOT / '.pytest_cache' / 'jax'),
+              'JAX_COMPILATION_CACHE_MAX_SIZE': str(CACHE_MAX_BYTES),
+              'JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS': '0.5'}
+  for key, value in settings.items():
+    os.environ.setdefault(key, value)
+  import jax  # pylint: disable=g-import-not-at-top
+  jax.config.update('jax_compilation_cache_dir', os.environ['JAX_COMPILATION_CACHE_DIR'])
+  jax.config.update('jax_compilation_cache_max_size',
+                    int(os.environ['JAX_COMPILATION_CACHE_MAX_SIZE']))
+  jax.config.update('jax_persistent_cache_min_compile_time_secs',
+                    float(os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS']))
+
+
+_compilation_cache()
 
 
 def _dataroot(variable: str, default: pathlib.Path) -> pathlib.Path:

@@ -36,6 +36,7 @@ def run(args) -> int:
   from cftrack_jax.data import nuscenes_reader
   from cftrack_jax.viz import render
   from cftrack_jax.viz import scene
+
   # pylint: enable=g-import-not-at-top
   cameras = getattr(args, 'cameras', None) or ('CAM_FRONT',)
   if isinstance(cameras, str):

@@ -89,20 +89,24 @@ def annotated_box_table(cfg, entries, t_max: int, nusc=None) -> dict[tuple[str, 
     gc.collect()
     return table
 
-  def read(max_objs):
-    opts = nuscenes_reader.ReaderOptions.from_config(cfg.data, occlusion_filter=False,
-                                                     max_objs=max_objs)
-    reader = nuscenes_reader.Reader(nusc, opts)
-    rows = [[reader.read_boxes(tok, camera, scene) for tok in tokens]
-            for scene, camera, tokens in entries]
-    most = max(int(b.mask.sum()) + st['truncated_boxes'] for r in rows for b, st in r)
-    return rows, most
+  def reader(max_objs):
+    return nuscenes_reader.Reader(nusc, nuscenes_reader.ReaderOptions.from_config(
+        cfg.data, occlusion_filter=False, max_objs=max_objs))
 
   max_objs = int(cfg.data.max_objs)
-  rows, most = read(max_objs)
+  narrow = reader(max_objs)
+  rows = [[narrow.read_boxes(tok, camera, scene) for tok in tokens]
+          for scene, camera, tokens in entries]
+  most = max(int(b.mask.sum()) + st['truncated_boxes'] for r in rows for b, st in r)
   if most > max_objs:
+    # Only the frames that were cut are read again, at the larger O; the others are padded
+    # (padding sits at the end: the same boxes as reading every frame at that O).
+    wide, (tail, _) = reader(most), nuscenes_reader.pad_boxes({'cls': []}, most - max_objs)
+    rows = [[wide.read_boxes(tok, camera, scene) if st['truncated_boxes'] else
+             (jax.tree.map(lambda a, e: np.concatenate([a, e]), b, tail), st)
+             for tok, (b, st) in zip(tokens, r)]
+            for (scene, camera, tokens), r in zip(entries, rows)]
     max_objs = most
-    rows, _ = read(max_objs)
   empty, _ = nuscenes_reader.pad_boxes({'cls': []}, max_objs)
   return {(scene, camera): stack([b for b, _ in seq_rows] + [empty] * (t_max - len(seq_rows)))
           for (scene, camera, _), seq_rows in zip(entries, rows)}

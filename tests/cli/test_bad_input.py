@@ -339,6 +339,7 @@ def test_every_project_error_is_one_cftrack_error(monkeypatch, tmp_path, capsys)
   DataError are one class."""
   import ast  # pylint: disable=g-import-not-at-top
   import importlib  # pylint: disable=g-import-not-at-top
+
   from cftrack_jax.training import trainer  # pylint: disable=g-import-not-at-top
   found = []
   for path in sorted([*(ROOT / 'cftrack_jax').rglob('*.py'), *(ROOT / 'benchmarks').glob('*.py'),
@@ -711,7 +712,9 @@ def test_ctrl_c_stops_track_early_and_during_compilation(synth_root, small_cfg_f
     out = tmp_path / name
     argv = [sys.executable, '-m', 'cftrack_jax.cli',
             *_track_gt_argv(synth_root, out, f'--config.cache_dir={cache}')]
-    code, after_s, err = _interrupt_run(argv, {'JAX_LOG_COMPILES': '1'}, when, delay)
+    # Without the persistent compilation cache: the second press must land in a real compile.
+    code, after_s, err = _interrupt_run(
+        argv, {'JAX_LOG_COMPILES': '1', 'JAX_ENABLE_COMPILATION_CACHE': '0'}, when, delay)
     assert code == 130, (name, code, err[-3000:])
     assert _ours(err) == [_INTERRUPTED], (name, err[-3000:])
     assert 'Traceback' not in err and after_s < interrupts.GRACE_S + 3, (name, after_s)

@@ -191,12 +191,18 @@ def test_parked_object_hidden_with_a_vertical_velocity_keeps_its_id(track_cfg):
 
 
 # ----------------------------------------------------------------------------- six cameras
-def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track):
+@pytest.fixture(scope='module')
+def cache6(tmp_path_factory):
+  """dataroot -> its six-camera cache folder, one per dataroot (converted on first use)."""
+  return functools.cache(lambda root: str(tmp_path_factory.mktemp('cache6')))
+
+
+def _gt_scene_mode(root, out, cache6, matcher: str = 'greedy', **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
   against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
-  cfg.cache_dir = str(tmp_path_factory.mktemp('cache6'))
+  cfg.cache_dir = cache6(str(root))
   cfg.data.cameras = CAMERAS6
   cfg.track.mode = 'scene'
   cfg.track.merge = 'center'   # exact duplicates (no noise): the class-aware centre distance
@@ -210,8 +216,8 @@ def _gt_scene_mode(root, out, tmp_path_factory, matcher: str = 'greedy', **track
   return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
 
 
-def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factory):
-  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6'), tmp_path_factory)
+def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factory, cache6):
+  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6'), cache6)
   # Camera mode on the same input: AMOTA 0.745, IDS 134 (README). Coasting in the ground plane
   # removed the 3 switches of two cars hidden 10 and 11 samples (their tracks had sunk 2.2 and
   # 3 m with the annotations' vertical velocity). The greedy matcher (detections in score
@@ -224,38 +230,38 @@ def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factor
   # (0.6 m from one seen by two cameras) that then takes that one's track (30 px against 0 px).
   assert m['amota'] > 0.99 and m['ids'] <= 6 and m['recall'] > 0.99
   # The optimal assignment resolves all of them: no id switch.
-  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6_h'), tmp_path_factory,
-                     'hungarian')
+  m = _gt_scene_mode(real6_root, tmp_path_factory.mktemp('real6_h'), cache6, 'hungarian')
   assert m['amota'] > 0.99 and m['ids'] == 0 and m['recall'] > 0.99
 
 
 @pytest.mark.slow
-def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory):
+def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory, cache6):
   """The default world over six cameras (slow: it writes its own world; the same path, noise-free
   ground truth in scene mode scored by the devkit on a six-camera synthetic world, runs by default
   in test_the_paper_pool_holds_a_dense_360_degree_scene, and on the real fixture in
   test_real_six_cameras_ground_truth_in_scene_mode)."""
   root = synth.write_dataset(tmp_path_factory.mktemp('synth6'), scenes=4, samples_per_scene=6,
                              cameras=CAMERAS6)
-  m = _gt_scene_mode(root, tmp_path_factory.mktemp('synth6_out'), tmp_path_factory)
+  m = _gt_scene_mode(root, tmp_path_factory.mktemp('synth6_out'), cache6)
   assert m['amota'] > 0.93 and m['ids'] <= 1
 
 
-def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_factory, capsys):
+def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_factory, cache6,
+                                                      capsys):
   """The dense world (over 128 evaluated objects in its scene, over 100 in each sample) tracked
   noise-free in scene mode with cftrack_jax/configs/paper_nuscenes.py's pool: nothing lost, AMOTA >= 0.99.
   The paper config's old pool of 128 slots for all six cameras loses births there, which
   run.json counts and one warning line reports."""
   paper = tracker_defaults.track_config()
   out = tmp_path_factory.mktemp('dense_paper')
-  m = _gt_scene_mode(dense_root, out, tmp_path_factory, num_slots=paper.num_slots,
+  m = _gt_scene_mode(dense_root, out, cache6, num_slots=paper.num_slots,
                      max_age=paper.max_age)
   lost = json.loads((out / 'run.json').read_text())['lost']
   assert not any(lost.values()), lost
   assert m['amota'] >= 0.99, m
   capsys.readouterr()
   out = tmp_path_factory.mktemp('dense_128')
-  m = _gt_scene_mode(dense_root, out, tmp_path_factory, num_slots=128, max_age=paper.max_age)
+  m = _gt_scene_mode(dense_root, out, cache6, num_slots=128, max_age=paper.max_age)
   lost = json.loads((out / 'run.json').read_text())['lost']
   assert lost['births'] > 0 and m['amota'] < 0.99
   warning = [line for line in capsys.readouterr().err.splitlines() if 'track slot' in line]
