@@ -14,7 +14,7 @@ study config's (studies/configs/association.py).
 `cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
 to its results. The ablation replays those detections through the same scanned tracker with
 each variant, so the variants differ in nothing but the association. Each variant is exported
-(R/ablation/<variant>/tracking_results.json) and scored with the devkit's TrackingEval
+batch by batch as `cftrack track` exports (R/ablation/<variant>/tracking_results.json) and scored with the devkit's TrackingEval
 (`evaluate.evaluate_tracking`, the split's ground truth built once); the table goes into
 R/metrics.json under "ablation" and R/ablation.md.
 """
@@ -31,7 +31,6 @@ from cftrack_jax.data import nuscenes_reader
 from cftrack_jax.detections import file
 from cftrack_jax.evaluation import evaluate
 from cftrack_jax.evaluation import summary
-from cftrack_jax.nuscenes import export
 from cftrack_jax.tracking import camera
 from cftrack_jax.tracking import split as split_lib
 
@@ -75,18 +74,20 @@ def ablation_from_results(results_dir, dataroot, version: str, split: str, varia
   cfg.dataroot, cfg.version = str(dataroot), version
   if nusc is None:
     nusc = nuscenes_reader.load_nuscenes(version, dataroot)
-  seqs = split_lib.load_split(cfg, split)
+  scenes = split_lib.split_scenes(cfg, split)   # read one scene batch at a time
   recorded = split_lib.load_detections(results_dir / 'detections.npz')
   gt = evaluate.tracking_ground_truth(nusc, split)
   table = {}
   for variant in variants:
-    results, _ = split_lib.track_split(cfg, seqs, file.replay, None,
-                                       run['scenes_per_batch'], extras=recorded,
-                                       track_cfg=variant_track_config(variant, cfg.track))
-    content = split_lib.results_dicts(results, seqs, kinds=('tracking',))['tracking']
     out = results_dir / 'ablation' / variant
-    export.write_results(out / evaluate.RESULT_FILES['tracking'], content)
-    metrics, _ = evaluate.evaluate_tracking(content, nusc, split, out_dir=out, gt=gt)
+    out.mkdir(parents=True, exist_ok=True)
+    # Exported batch by batch, as `cftrack track`: memory holds one batch's outputs.
+    with split_lib.SplitWriter(out, kinds=('tracking',), detections=False) as written:
+      split_lib.track_split(cfg, scenes, file.replay, None, run['scenes_per_batch'],
+                            extras=recorded, track_cfg=variant_track_config(variant, cfg.track),
+                            on_batch=written.add)
+    metrics, _ = evaluate.evaluate_tracking(out / evaluate.RESULT_FILES['tracking'], nusc, split,
+                                            out_dir=out, gt=gt)
     table[variant] = {k: evaluate.tracking_section(metrics)[k] for k in COLUMNS}
   return table
 

@@ -399,14 +399,17 @@ class SplitWriter:
       w.lost_per_scene, w.frames, w.sequences, w.padded_frames
 
   Writes R/tracking_results.json and R/detection_results.json (write_results' files, byte for
-  byte, for batches in the split's order) and R/detections.npz (save_detections' arrays), each
+  byte, for batches in the split's order; `kinds`) and R/detections.npz (save_detections'
+  arrays; detections=False: not written), each
   under a temporary name until the block ends without an error (on an error none is left).
   Counts per scene what the buffers and the export lost (lost_per_scene's; radar: the
   detector reads radar points) and the frames.
   """
 
-  def __init__(self, out_dir, kinds=('tracking', 'detection'), radar: bool = True):
+  def __init__(self, out_dir, kinds=('tracking', 'detection'), radar: bool = True,
+               detections: bool = True):
     self.out_dir, self.kinds, self.radar = pathlib.Path(out_dir), tuple(kinds), radar
+    self.detections = detections
     self.lost_per_scene: dict[str, dict[str, int]] = {}
     self.frames = self.sequences = self.padded_frames = self._batches = 0
     self._stack = contextlib.ExitStack()
@@ -415,7 +418,8 @@ class SplitWriter:
     with contextlib.ExitStack() as stack:
       self._writers = {kind: stack.enter_context(export.ResultsWriter(
           self.out_dir / f'{kind}_results.json', kind)) for kind in self.kinds}
-      self._detections = stack.enter_context(_DetectionsFile(self.out_dir / 'detections.npz'))
+      self._detections = (stack.enter_context(_DetectionsFile(self.out_dir / 'detections.npz'))
+                          if self.detections else None)
       self._stack = stack.pop_all()
     return self
 
@@ -426,7 +430,8 @@ class SplitWriter:
     for kind, boxes in batch_boxes(groups, out, dets, self.kinds).items():
       cut[kind] = {}
       self._writers[kind].add(boxes, tokens, cut=cut[kind])
-    self._detections.add(self._batches, dets)
+    if self._detections is not None:
+      self._detections.add(self._batches, dets)
     self._batches += 1
     self.lost_per_scene.update(lost_per_scene([(groups, out, dets)], cut, self.radar))
     seqs = [seq for group in groups for seq in group]

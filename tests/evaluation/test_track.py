@@ -171,3 +171,25 @@ def test_track_failing_midway_leaves_no_partial_file(synth_root, gt_cache, tmp_p
     track_lib.track(cfg, out, detections='gt', split=SPLIT)
   assert [p.name for p in out.iterdir()] == ['tracking_results.json']
   assert (out / 'tracking_results.json').read_text() == 'earlier'
+
+
+def test_the_ablation_replays_the_recorded_detections(noisy_run, synth_root, synth_nusc):
+  """`cftrack eval --ablation association` (evaluation/ablation.py) replays R/detections.npz
+  batch by batch: its 'full' variant is the run's own association, so its export is the run's
+  tracking_results.json byte for byte and scores what the run scored; 'pixel' drops the depth
+  and velocity terms on the same detections (the same boxes: only their ids can differ)."""
+  from cftrack_jax.evaluation import ablation  # pylint: disable=g-import-not-at-top
+  out, metrics, _ = noisy_run
+  table = ablation.ablation_from_results(out, synth_root, 'v1.0-mini', SPLIT,
+                                         variants=('full', 'pixel'), nusc=synth_nusc)
+  full = out / 'ablation' / 'full'
+  assert ((full / 'tracking_results.json').read_bytes() ==
+          (out / 'tracking_results.json').read_bytes())
+  assert not (full / 'detections.npz').exists() and not list(full.glob('*.partial'))
+  assert table['full']['amota'] == pytest.approx(metrics['tracking']['amota'])
+  assert table['full']['ids'] == metrics['tracking']['ids']
+  pixel = json.loads((out / 'ablation' / 'pixel' / 'tracking_results.json').read_text())
+  run = json.loads((out / 'tracking_results.json').read_text())
+  boxes = lambda r: sorted((tok, tuple(b['translation'])) for tok, bs in r['results'].items()
+                           for b in bs)
+  assert boxes(pixel) == boxes(run)
