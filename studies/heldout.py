@@ -13,7 +13,8 @@ each checkpoint (a `cftrack train` run folder) and world runs what a user runs:
     cftrack eval --results R --dataroot WORLD --split heldout [--ablation association]
 
 and keeps each (checkpoint, world)'s devkit metrics in W/heldout.json (a rerun computes only the
-rows it lacks). The summary, W/heldout.md and the JSON's 'summary', gives every metric as the
+rows it lacks, and again every row an earlier call scored another way: another checkpoint folder
+under the name, world, mode, overrides or ablation). The summary, W/heldout.md and the JSON's 'summary', gives every metric as the
 mean and the sample standard deviation over the worlds, the paired world-by-world difference
 of each checkpoint to config.baseline (default the first), the per-class AP, and for the
 checkpoints of config.ablation the association variants on the network's own recorded
@@ -74,6 +75,13 @@ def world(c, work: pathlib.Path, seed: int) -> pathlib.Path:
                         cameras=tuple(c.cameras), seed=seed, preset=c.preset)
     synth.write_custom_split(data, SPLIT)
   return data
+
+
+def settings(c, run: str, seed: int, ablation: bool) -> dict:
+  """What a row is scored with (its checkpoint, world, tracking mode and overrides, ablation):
+  a row of WORKDIR/heldout.json is reused only by a call that would score it the same way."""
+  return dict(checkpoint=str(run), world=world_name(c, seed), mode=c.mode,
+              overrides=list(c.overrides), ablation=bool(ablation))
 
 
 def score(c, run: str, data: pathlib.Path, out: pathlib.Path, ablation: bool, nusc) -> dict:
@@ -205,12 +213,13 @@ def run(args: argparse.Namespace) -> int:
     nusc = None
     for name, run_dir in runs.items():
       key = f'{name}/{seed}'
-      if key in rows:
-        continue
-      nusc = nusc or nuscenes_reader.load_nuscenes(VERSION, str(data))
       ablation = 'all' in c.ablation or name in c.ablation
+      scored_with = settings(c, run_dir, seed, ablation)
+      if rows.get(key, {}).get('settings') == scored_with:
+        continue   # an earlier call scored it the same way; any other row is scored again
+      nusc = nusc or nuscenes_reader.load_nuscenes(VERSION, str(data))
       rows[key] = dict(score(c, run_dir, data, work / name / world_name(c, seed), ablation,
-                             nusc), checkpoint=run_dir, world=str(data))
+                             nusc), checkpoint=run_dir, world=str(data), settings=scored_with)
       path.write_text(json.dumps(dict(rows=rows), indent=1) + '\n')
       print(f'[heldout] {key}: ' + json.dumps({k: rows[key][k] for k in ('map', 'amota', 'ids')}),
             flush=True)

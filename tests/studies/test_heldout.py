@@ -85,3 +85,31 @@ def test_the_reference_on_one_small_heldout_world(tmp_path):
                     ).read_text())
   assert run['config']['track']['num_slots'] == 40 and run['config']['track']['max_age'] == 3
   assert (tmp_path / 'w' / 'heldout.md').read_text().startswith('1 held-out worlds')
+
+
+def test_a_rerun_reuses_only_rows_scored_the_same_way(tmp_path, monkeypatch):
+  """Rows are keyed NAME/SEED; one is reused only when the call would score it with the same
+  checkpoint, world, mode, overrides and ablation (before: any row of the name was, so a rerun
+  with other overrides mixed rows scored two ways in one table)."""
+  from cftrack_jax import cli  # pylint: disable=g-import-not-at-top
+  run = tmp_path / 'run'
+  run.mkdir()
+  (run / 'config.json').write_text('{}')
+  calls = []
+
+  def fake_score(c, run_dir, data, out, ablation, nusc):
+    calls.append((list(c.overrides), ablation))
+    return {k: 0.5 for k in heldout.DETECTION + heldout.TRACKING} | {'per_class_ap': {}}
+
+  monkeypatch.setattr(heldout, 'world', lambda c, work, seed: work / f'world{seed}')
+  monkeypatch.setattr(heldout, 'score', fake_score)
+  monkeypatch.setattr(heldout.nuscenes_reader, 'load_nuscenes', lambda *a: None)
+  base = ['study', 'heldout', '--workdir', str(tmp_path / 'w'), '--checkpoint', f'a={run}',
+          '--config.seeds=1', '--config.ablation=']
+  for extra in ([], [], ['--config.overrides=decode.K=64'], ['--config.overrides=decode.K=64'],
+                ['--config.overrides=decode.K=64', '--config.ablation=a']):
+    assert heldout.run(cli.parse_args(base + extra)) == 0
+  assert calls == [([], False), (['decode.K=64'], False), (['decode.K=64'], True)]
+  rows = json.loads((tmp_path / 'w' / 'heldout.json').read_text())['rows']
+  assert rows['a/1']['settings'] == dict(checkpoint=str(run), world='world-demo-1cam-12x20-s1',
+                                         mode='', overrides=['decode.K=64'], ablation=True)
