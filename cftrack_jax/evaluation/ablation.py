@@ -8,7 +8,8 @@ network outputs (`cftrack eval --ablation association ...`).
   hungarian       the full cost, optimal assignment (optax) instead of greedy
 
 `variant_overrides` defines each variant once, on top of a base cfg.track: here the run's
-config; `cftrack study gt-ablation` and the study's table (studies/association.py) use the
+config (where its beta or delta is 0, a variant is pixel by construction: the table says so
+under it, `same_as_pixel`); `cftrack study gt-ablation` and the study's table (studies/association.py) use the
 study config's (studies/configs/association.py).
 
 `cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
@@ -92,21 +93,42 @@ def ablation_from_results(results_dir, dataroot, version: str, split: str, varia
   return table
 
 
-def format_table(table: dict) -> str:
-  """Markdown table: one row per variant."""
+def same_as_pixel(track: Mapping) -> dict[str, str]:
+  """{variant: why} of the variants whose cost is pixel's by construction on `track`'s weights
+  (the variants keep the run's beta and delta: at 0 a term adds nothing)."""
+  beta, delta = float(track['beta']), float(track['delta'])
+  out = {}
+  if beta == 0.0:
+    out['pixel_depth'] = 'beta is 0'
+  if delta == 0.0:
+    out['pixel_velocity'] = 'delta is 0'
+  if beta == delta == 0.0:
+    out['full'] = 'beta and delta are 0'
+  return out
+
+
+def format_table(table: dict, track: Mapping | None = None) -> str:
+  """Markdown table: one row per variant; with the run's cfg.track, a line under it for each
+  variant that is pixel by construction (same_as_pixel)."""
   rows = [[v] + [summary.cell(table[v][k], k) for k in COLUMNS] for v in table]
-  return summary.markdown_table(('association',) + COLUMNS, rows)
+  text = summary.markdown_table(('association',) + COLUMNS, rows)
+  if track is None:
+    return text
+  notes = [f"{v}: the run's {why}, so its cost is pixel's"
+           for v, why in same_as_pixel(track).items() if v in table]
+  return '\n\n'.join([text, '\n'.join(notes)]) if notes else text
 
 
 def run(args) -> int:
   """`cftrack eval --ablation association --results R ...`."""
   table = ablation_from_results(args.results, args.dataroot, args.version, args.split)
   results_dir = pathlib.Path(args.results)
+  track = json.loads((results_dir / 'run.json').read_text())['config']['track']
   metrics_path = results_dir / 'metrics.json'
   metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
   metrics['ablation'] = table
   metrics_path.write_text(json.dumps(metrics, indent=1) + '\n')
-  text = format_table(table)
+  text = format_table(table, track)
   (results_dir / 'ablation.md').write_text(text + '\n')
   print(text)
   return 0

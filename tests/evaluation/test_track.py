@@ -193,3 +193,13 @@ def test_the_ablation_replays_the_recorded_detections(noisy_run, synth_root, syn
   boxes = lambda r: sorted((tok, tuple(b['translation'])) for tok, bs in r['results'].items()
                            for b in bs)
   assert boxes(pixel) == boxes(run)
+  # The run's beta is 0 (the tracker's default): pixel + depth is pixel by construction, and
+  # the table says so under it.
+  track = json.loads((out / 'run.json').read_text())['config']['track']
+  assert track['beta'] == 0.0 and track['delta'] > 0
+  assert ablation.same_as_pixel(track) == {'pixel_depth': 'beta is 0'}
+  assert ablation.same_as_pixel(dict(beta=0.0, delta=0.0)).keys() == {
+      'pixel_depth', 'pixel_velocity', 'full'}
+  text = ablation.format_table({**table, 'pixel_depth': table['pixel']}, track)
+  assert text.splitlines()[-1] == "pixel_depth: the run's beta is 0, so its cost is pixel's"
+  assert ablation.format_table(table, track) == ablation.format_table(table)   # none shown
