@@ -14,12 +14,12 @@ each checkpoint (a `cftrack train` run folder) and world runs what a user runs:
 
 and keeps each (checkpoint, world)'s devkit metrics in W/heldout.json (a rerun computes only the
 rows it lacks, and again every row an earlier call scored another way: another checkpoint folder
-under the name, world, mode, overrides or ablation). The summary, W/heldout.md and the JSON's 'summary', gives every metric as the
-mean and the sample standard deviation over the worlds, the paired world-by-world difference
-of each checkpoint to config.baseline (default the first), the per-class AP, and for the
-checkpoints of config.ablation the association variants on the network's own recorded
-detections (cftrack_jax/evaluation/ablation.py), with their paired difference to the first.
-The worlds' caches sit in W/cache-WORLD.
+under the name, world, mode, overrides or ablation). The summary, W/heldout.md and the JSON's
+'summary', gives every metric as the mean and the sample standard deviation over the worlds,
+the paired world-by-world difference of each checkpoint to config.baseline (default the
+first), the per-class AP, and for the checkpoints of config.ablation the association variants
+on the network's own recorded detections (cftrack_jax/evaluation/ablation.py), with their
+paired difference to the first. The worlds' caches sit in W/cache-WORLD.
 """
 
 from __future__ import annotations

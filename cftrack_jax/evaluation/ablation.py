@@ -9,15 +9,15 @@ network outputs (`cftrack eval --ablation association ...`).
 
 `variant_overrides` defines each variant once, on top of a base cfg.track: here the run's
 config (where its beta or delta is 0, a variant is pixel by construction: the table says so
-under it, `same_as_pixel`); `cftrack study gt-ablation` and the study's table (studies/association.py) use the
-study config's (studies/configs/association.py).
+under it, `same_as_pixel`); `cftrack study gt-ablation` and the study's table
+(studies/association.py) use the study config's (studies/configs/association.py).
 
 `cftrack track --checkpoint W` records every frame's decoded detections (R/detections.npz) next
 to its results. The ablation replays those detections through the same scanned tracker with
 each variant, so the variants differ in nothing but the association. Each variant is exported
-batch by batch as `cftrack track` exports (R/ablation/<variant>/tracking_results.json) and scored with the devkit's TrackingEval
-(`evaluate.evaluate_tracking`, the split's ground truth built once); the table goes into
-R/metrics.json under "ablation" and R/ablation.md.
+batch by batch as `cftrack track` exports (R/ablation/<variant>/tracking_results.json) and
+scored with the devkit's TrackingEval (`evaluate.evaluate_tracking`, the split's ground truth
+built once); the table goes into R/metrics.json under "ablation" and R/ablation.md.
 """
 
 from __future__ import annotations
@@ -107,6 +107,11 @@ def same_as_pixel(track: Mapping) -> dict[str, str]:
   return out
 
 
+def run_track(results_dir) -> dict:
+  """The cfg.track that `cftrack track` recorded in R/run.json (the variants' base)."""
+  return json.loads((pathlib.Path(results_dir) / 'run.json').read_text())['config']['track']
+
+
 def format_table(table: dict, track: Mapping | None = None) -> str:
   """Markdown table: one row per variant; with the run's cfg.track, a line under it for each
   variant that is pixel by construction (same_as_pixel)."""
@@ -123,12 +128,11 @@ def run(args) -> int:
   """`cftrack eval --ablation association --results R ...`."""
   table = ablation_from_results(args.results, args.dataroot, args.version, args.split)
   results_dir = pathlib.Path(args.results)
-  track = json.loads((results_dir / 'run.json').read_text())['config']['track']
   metrics_path = results_dir / 'metrics.json'
   metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
   metrics['ablation'] = table
   metrics_path.write_text(json.dumps(metrics, indent=1) + '\n')
-  text = format_table(table, track)
+  text = format_table(table, run_track(results_dir))
   (results_dir / 'ablation.md').write_text(text + '\n')
   print(text)
   return 0

@@ -235,8 +235,7 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
   table = ablation.ablation_from_results(results, data, version, split, nusc=nusc)
   metrics['ablation'] = table
   (results / 'metrics.json').write_text(json.dumps(metrics, indent=1) + '\n')
-  run_track = json.loads((results / 'run.json').read_text())['config']['track']
-  print(ablation.format_table(table, run_track))
+  print(ablation.format_table(table, ablation.run_track(results)))
 
   print('[demo] depth error of the primary head against the radar secondary head')
   depth_rows = radar_depth.table(radar_depth.depth_errors(

@@ -22,10 +22,12 @@ def test_capacity_warnings_name_the_scenes_and_the_key():
   assert lines[1].startswith('warning: 12 radar points') and 'data.max_pc (now 256)' in lines[1]
 
 
-def test_box_table_widens_to_the_fullest_frame_and_reads_only_those_again(dense_root):
-  """The dense world at max_objs 150 (its CAM_FRONT frames hold 112-129 boxes, CAM_BACK 205-229): the table's O is its fullest frame's box count, and every
-  frame equals a reader that never cuts (max_objs = that count) read frame by frame; only the
-  frames that were cut are read a second time."""
+def test_box_table_widens_to_the_fullest_frame_and_reads_only_those_again(dense_root,
+                                                                          monkeypatch):
+  """The dense world at max_objs 150 (its CAM_FRONT frames hold 112-129 boxes, CAM_BACK
+  205-229): the table's O is its fullest frame's box count, and every frame equals a reader
+  that never cuts (max_objs = that count) read frame by frame; only the frames that were cut
+  are read a second time."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version, cfg.data.max_objs = str(dense_root), 'v1.0-mini', 150
   nusc = nuscenes_reader.load_nuscenes(cfg.version, cfg.dataroot)
@@ -39,11 +41,9 @@ def test_box_table_widens_to_the_fullest_frame_and_reads_only_those_again(dense_
     calls.append(self.opts.max_objs)
     return read_boxes(self, token, camera, scene_name)
 
-  nuscenes_reader.Reader.read_boxes = counted
-  try:
-    table = split_lib.annotated_box_table(cfg, entries, len(tokens) + 1, nusc)
-  finally:
-    nuscenes_reader.Reader.read_boxes = read_boxes
+  monkeypatch.setattr(nuscenes_reader.Reader, 'read_boxes', counted)
+  table = split_lib.annotated_box_table(cfg, entries, len(tokens) + 1, nusc)
+  monkeypatch.undo()
   full = nuscenes_reader.Reader(nusc, nuscenes_reader.ReaderOptions.from_config(
       cfg.data, occlusion_filter=False, max_objs=1000))
   counts = {(cam, t): int(full.read_boxes(t, cam, scene['name'])[0].mask.sum())
