@@ -14,9 +14,9 @@ slots, M = 128 track slots; the association study's noise):
   residuals for the backward pass.
 Times are medians over `repeats` runs after a warm-up (compilation excluded).
 
-With `train_lengths`, the whole train step of cftrack_jax/configs/synthetic_small.py with the network
-(benchmarks/train.py's figures, `train_clip{T}_*`): `train_batch_clips` clips of T frames with
-the clip loss (cfg.loss.clip_frames = T), against `train_pair{T}_*`, the frame-pair loss on
+With `train_lengths`, the whole train step of cftrack_jax/configs/synthetic_small.py with the
+network (benchmarks/train.py's figures, `train_clip{T}_*`): `train_batch_clips` clips of T frames
+with the clip loss (cfg.loss.clip_frames = T), against `train_pair{T}_*`, the frame-pair loss on
 batches of as many frames (clips * T), so that the two see the same number of images per step;
 and `train_clip{T}_remat_*`, the clip step with the network run frame by frame under
 jax.checkpoint (cfg.loss.remat, cftrack_task.per_frame): its XLA temporaries against the clip

@@ -9,8 +9,8 @@ Runs on the real nuScenes fixture (scene-0916, CAM_FRONT; $CFTRACK_NUSCENES_REAL
 ../shared/fixtures/nuscenes_real beside the checkout). Conversion is timed from a fresh cache
 (reader + image check + write, devkit loading excluded); the pipeline in-process
 (num_workers = 0, so the figure is per host core) at each config's batch size, after one warm-up
-batch. `paper` = cftrack_jax/configs/paper_nuscenes.py (800x448, 1000 radar points, 128 objects), `small` =
-cftrack_jax/configs/synthetic_small.py (224x128, 256 points, 32 objects).
+batch. `paper` = cftrack_jax/configs/paper_nuscenes.py (800x448, 1000 radar points, 128 objects),
+`small` = cftrack_jax/configs/synthetic_small.py (224x128, 256 points, 32 objects).
 
 `convert_workers_N_*`: the paper config's conversion of the six-camera fixture (scene-0916, six
 sequences; $CFTRACK_NUSCENES_REAL_6CAM or ../shared/fixtures/nuscenes_real_6cam) in N worker

@@ -12,7 +12,8 @@ import numpy as np
 
 
 def centertrack_greedy(ct, tracking, det_bbox, det_cls, tr_ct, tr_bbox, tr_cls):
-  """CenterTrack's Tracker.step distance, gates and greedy_assignment (docs/reference.md §7.2), float64.
+  """CenterTrack's Tracker.step distance, gates and greedy_assignment (docs/reference.md §7.2),
+  float64.
 
   Squared distance between (ct + tracking) and the track ct, gated by both box areas and the
   class; rows in order take their argmin while it is < 1e16, and the column is set to 1e18.
@@ -100,7 +101,8 @@ def ref_pc_dep_to_hm(pc_hm, pc_dep, dep, bbox, dist_thresh, max_pc_dist, ratio=0
 
 
 def ref_gt_pc_hm(pc_dep_hwc, boxes, calib, trans_output, max_pc_dist, parity):
-  """docs/reference.md §3.3: GT boxes in annotation order, output-space clipped boxes. Returns HWC."""
+  """docs/reference.md §3.3: GT boxes in annotation order, output-space clipped boxes.
+  Returns HWC."""
   pc_dep = np.ascontiguousarray(np.asarray(pc_dep_hwc).transpose(2, 0, 1))
   out_h, out_w = pc_dep.shape[1:]
   pc_hm = np.zeros_like(pc_dep)
@@ -135,7 +137,8 @@ def ref_sigmoid(x):
 
 
 def ref_pred_pc_hm(pc_dep_hwc, outputs, calib, trans_output, k, max_pc_dist, parity):
-  """docs/reference.md §3.4 generate_pc_hm (parity) or the paper's procedure; outputs are HWC. Returns HWC."""
+  """docs/reference.md §3.4 generate_pc_hm (parity) or the paper's procedure; outputs are HWC.
+  Returns HWC."""
   pc_dep = np.ascontiguousarray(np.asarray(pc_dep_hwc).transpose(2, 0, 1))
   out_h, out_w = pc_dep.shape[1:]
   hm = np.asarray(outputs['hm']).transpose(2, 0, 1)   # C,H,W

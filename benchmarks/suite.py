@@ -6,7 +6,8 @@ Each benchmark lives in its own module and returns a flat dict of figures:
   model  benchmarks/model.py  the forward pass, and the in-graph frustum fusion vs its NumPy loop
   track  benchmarks/track.py  the jitted association and the scene scan vs CenterTrack's loop
   train  benchmarks/train.py  examples/s, compile time and peak memory of the jitted train step
-  eval   benchmarks/evaluation.py   the devkit's sequential TrackingEval vs the per-class process pool
+  eval   benchmarks/evaluation.py   the devkit's sequential TrackingEval vs the per-class
+         process pool
   clip   benchmarks/clip.py   the clip loss's gradient through the soft tracker vs the hard scan,
          per clip length (ms and XLA temporary memory)
   device benchmarks/device.py the one command for a GPU machine (at most 8 minutes): the paper

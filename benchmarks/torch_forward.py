@@ -48,7 +48,8 @@ PREFIX = 'forward_vs_torch'
 
 
 def _config(node: str, input_wh: tuple[int, int]):
-  """cftrack_jax/configs/paper_nuscenes.py at input_wh (full-res image = the input, as dummy_inputs' calib)."""
+  """cftrack_jax/configs/paper_nuscenes.py at input_wh (full-res image = the input, as
+  dummy_inputs' calib)."""
   cfg = paper_nuscenes.get_config()
   cfg.data.input_w, cfg.data.input_h = input_wh
   cfg.data.image_w, cfg.data.image_h = input_wh

@@ -12,8 +12,8 @@ Figures (flat, docs/design.md §12: a ratio against a reference measured in the 
   association_streamed_ms (`greedy_associate`: row costs computed inside the row loop),
   association_sequential_ms (the row loop over a precomputed [K,M] matrix) and
   association_rounds_ms (parallel rounds over the matrix).
-* track_scene_ms: `camera_tracking.track_scene_jit` (one lax.scan) over a `scene_frames`-frame scene;
-  track_loop_ms: the Python loop of the jitted step over the same scene; track_scene_speedup.
+* track_scene_ms: `camera_tracking.track_scene_jit` (one lax.scan) over a `scene_frames`-frame
+  scene; track_loop_ms: the Python loop of the jitted step over the same scene; track_scene_speedup.
   track_ms_per_frame. With a network detect_fn: detect_ms_per_frame and detect_share (the
   network's part of the scan's time, from the detect_fn jitted alone over the same frames).
 * Scene mode on six-camera samples (`bench_six_cameras`): the scene scan against the six
@@ -144,7 +144,8 @@ def bench_scene(frames: int = 40, repeats: int = 5, detect_fn=None, params=None,
     detect_fn = gt_detections.detect
     params = gt_detections.Noise.create(center_px=2.0, drop=0.05, fp=1.0)
   cfg = camera_tracking.TrackConfig.from_config({}, num_slots=num_slots, max_age=2)
-  scan = suite.median_ms(lambda: camera_tracking.track_scene_jit(detect_fn, params, scene, cfg), repeats)
+  scan = suite.median_ms(lambda: camera_tracking.track_scene_jit(detect_fn, params, scene, cfg),
+                         repeats)
   loop = suite.median_ms(lambda: camera_tracking.track_scene_loop(detect_fn, params, scene, cfg),
                     max(2, repeats // 2))
   out = {'track_scene_ms': scan, 'track_loop_ms': loop, 'track_scene_speedup': loop / scan,

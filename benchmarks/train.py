@@ -4,8 +4,8 @@ The step is the one `cftrack train` runs: train/cftrack_task.make_task(config) a
 train/trainer.programs (forward with the GT-driven fusion, all losses, gradients, the optax
 update, state donated), the state from trainer.create_train_state, the batches from
 cftrack_jax.data.pipeline.make_train_iterator over a converted synthetic dataset
-(runs/bench/synth-4x6-0 for cftrack_jax/configs/synthetic_small.py). There is no reference implementation
-to race here; the figures are absolute:
+(runs/bench/synth-4x6-0 for cftrack_jax/configs/synthetic_small.py). There is no reference
+implementation to race here; the figures are absolute:
 
 * <cfg>_compile_s: lowering + XLA compilation of the step (timed apart, once);
 * <cfg>_step_ms, <cfg>_examples_per_s: median step time over `steps` steps after compilation,
@@ -121,7 +121,8 @@ def bench_config(cfg, name: str, steps: int) -> dict:
 
 
 def bench_train(quick: bool = False) -> dict:
-  """The train-step figures of cftrack_jax/configs/synthetic_small.py (and the paper config on a GPU)."""
+  """The train-step figures of cftrack_jax/configs/synthetic_small.py (and the paper config on a
+  GPU)."""
   steps = 3 if quick else 10
   out = bench_config(prepare(synthetic_small.get_config(), 4, 6), 'small', steps)
   if jax.default_backend() == 'gpu':

@@ -88,7 +88,8 @@ class EvalSet:
 
 
 def data_config(nusc, cameras: Sequence[str]):
-  """`cftrack track`'s default config (cftrack_jax/configs/synthetic_small.py) on nusc's dataroot, cameras."""
+  """`cftrack track`'s default config (cftrack_jax/configs/synthetic_small.py) on nusc's dataroot,
+  cameras."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(nusc.dataroot), str(nusc.version)
   cfg.data.cameras = tuple(cameras)

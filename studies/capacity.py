@@ -3,12 +3,12 @@
 `cftrack study capacity --root R [--root R2 ...] [--out runs/study/capacity.json]
 [--config.slots=128,256,512] [--config.ages=2,4,6,10,20,50] [--config.noise.center_px=8 ...]
 [--config.seeds=0]` (settings: studies/configs/capacity.py) tracks the ground truth of each
-six-camera dataroot's split in scene mode (cftrack_jax/configs/paper_nuscenes.py's tracker, each row setting
-num_slots and max_age), noise-free and perturbed by the association study's noise
+six-camera dataroot's split in scene mode (cftrack_jax/configs/paper_nuscenes.py's tracker, each row
+setting num_slots and max_age), noise-free and perturbed by the association study's noise
 (studies/configs/association.py), and scores every run with the devkit's TrackingEval on the
 ground truth the cameras were given (studies/association.py's EvalSet). Each row also
-sums what the tracker could not hold (camera_tracking.Lost: new tracks without a slot, coasting tracks
-evicted).
+sums what the tracker could not hold (camera_tracking.Lost: new tracks without a slot, coasting
+tracks evicted).
 
 The capacity a dataset needs comes from the data, not from the runs: `demand` counts, per
 scene, the annotated objects fed to the tracker (one per instance and sample, all cameras

@@ -1,9 +1,10 @@
 """The association parameters fitted through the soft tracker, on clips against frame pairs.
 
 `cftrack study clip-association` fits (alpha, beta, delta, the dustbin cost u and, in scene
-mode, the smoothing gains of the track state) by Adam on the clip loss of cftrack_jax/tracking/soft.py. The data are perturbed ground truth of
-synthetic mini_train (gt_detections.detect_labelled, the study's noise, training noise seeds
-distinct from the evaluation's). The loss is the same for two horizons:
+mode, the smoothing gains of the track state) by Adam on the clip loss of
+cftrack_jax/tracking/soft.py. The data are perturbed ground truth of synthetic mini_train
+(gt_detections.detect_labelled, the study's noise, training noise seeds distinct from the
+evaluation's). The loss is the same for two horizons:
 
 * clip-trained: clips of `clip_frames` frames (default 8). The soft tracker carries its own
   tracks through them, coasting, ageing, opened on false boxes, after its own mistakes.

@@ -14,8 +14,8 @@ into WORKDIR/NAME/curve.json (and a line per checkpoint on stdout). The learning
 early part of a longer one. The world is written once into WORKDIR/world and shared by every
 curve, as the demo's (10 scenes of about 20 key frames, CAM_FRONT, seed 0). A rerun resumes the
 training and scores only the checkpoints that curve.json does not hold yet. `--export-reference
-COMMIT` then writes the final variables as the demo's reference checkpoint (cftrack_jax/evaluation/demo.py).
-`--preset demo` uses the demo preset's world instead
+COMMIT` then writes the final variables as the demo's reference checkpoint
+(cftrack_jax/evaluation/demo.py). `--preset demo` uses the demo preset's world instead
 (WORKDIR/world_demo and WORKDIR/cache_demo, synth_world.PRESETS['demo']); `--dataroot D` any
 synthetic world. These are the runs behind the README's demo section.
 """

@@ -15,8 +15,8 @@ user runs them, each in its own process:
 devkit's evaluation is the slow stage)
 and records each stage's wall time and peak memory into W/scale.json: peak_rss_mib, the largest
 single process (os.wait4's ru_maxrss), and peak_tree_mib, the process tree together (its summed
-Pss, sampled every 0.25 s: the convert workers' shared pages counted once), with the least-squares line
-seconds = a + b x scenes of each stage and its extrapolation to nuScenes val (150 scenes) and
+Pss, sampled every 0.25 s: the convert workers' shared pages counted once), with the least-squares
+line seconds = a + b x scenes of each stage and its extrapolation to nuScenes val (150 scenes) and
 trainval (850 scenes), per camera. A rerun reuses the worlds and the rows already measured.
 """
 

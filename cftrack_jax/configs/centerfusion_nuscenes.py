@@ -1,7 +1,8 @@
 """CenterFusion's detection recipe (CenterFusion experiments/train.sh), as a named variant.
 
 The detector without the tracking inputs: the first stage of the two-stage schedule
-(detection, then tracking fine-tuning with cftrack_jax/configs/paper_nuscenes.py --config.init_from=W).
+(detection, then tracking fine-tuning with
+cftrack_jax/configs/paper_nuscenes.py --config.init_from=W).
 
   cftrack train --config cftrack_jax/configs/centerfusion_nuscenes.py --workdir runs/det \
       --config.dataroot=/data/nuscenes

@@ -1,6 +1,7 @@
 """The CPU-sized copy of the paper's setup on the synthetic world (`cftrack synth`).
 
-Same graph and code path as cftrack_jax/configs/paper_nuscenes.py, with smaller widths and resolution.
+Same graph and code path as cftrack_jax/configs/paper_nuscenes.py, with smaller widths and
+resolution.
 """
 
 from cftrack_jax.configs import paper_nuscenes

@@ -1,4 +1,5 @@
-"""Experiment configs: load a config (an installed name or a .py file), apply `--config.key=value` overrides, save the result.
+"""Experiment configs: load a config (an installed name or a .py file), apply `--config.key=value`
+overrides, save the result.
 
 A config file is a Python module with `get_config() -> ml_collections.ConfigDict`. Overrides
 name a (nested) existing key and are parsed against the type of the value already there, so

@@ -124,8 +124,8 @@ class Batch:
 class Targets:
   """Training targets on the output map (CenterNet / CenterFusion conventions), O = max_objs.
 
-  hm: [Ho,Wo,C] f32 Gaussian heatmaps; ind: [O] i32 flat index y*Wo + x; cls: [O] i32; mask: [O] f32.
-  reg: [O,2]; wh: [O,2] (output px); dep: [O,1] (m, times aug_scale); dim: [O,3];
+  hm: [Ho,Wo,C] f32 Gaussian heatmaps; ind: [O] i32 flat index y*Wo + x; cls: [O] i32;
+  mask: [O] f32. reg: [O,2]; wh: [O,2] (output px); dep: [O,1] (m, times aug_scale); dim: [O,3];
   amodel_offset: [O,2]; rotbin: [O,2] i32; rotres: [O,2]; tracking: [O,2] and tracking_mask [O];
   velocity: [O,3] and velocity_mask [O]; nuscenes_att: [O,8] and nuscenes_att_mask [O,8].
   """

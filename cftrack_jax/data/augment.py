@@ -62,7 +62,8 @@ def draw_affine(rng: np.random.Generator, aug, width: int, height: int
 
 
 def flip_boxes(boxes: types.Boxes, width: int) -> types.Boxes:
-  """Mirrors NumPy Boxes in a full-res image of `width` (CenterTrack's _flip_anns, docs/reference.md §1.4).
+  """Mirrors NumPy Boxes in a full-res image of `width` (CenterTrack's _flip_anns,
+  docs/reference.md §1.4).
 
   bbox and centre x -> W - 1 - x; alpha -> pi - alpha (alpha > 0) or -pi - alpha; rot_y -> the
   mirrored yaw pi - rot_y (wrapped); location x and the camera-frame velocity x negated.
@@ -85,7 +86,8 @@ def flip_boxes(boxes: types.Boxes, width: int) -> types.Boxes:
 
 
 def flip_radar(radar: np.ndarray, width: int) -> np.ndarray:
-  """Mirrors radar points [N,F]: x and vx negated, u -> W - 1 - u (CenterFusion, docs/reference.md §1.4)."""
+  """Mirrors radar points [N,F]: x and vx negated, u -> W - 1 - u (CenterFusion,
+  docs/reference.md §1.4)."""
   out = np.array(radar)
   f = types.RADAR_FIELD
   out[:, f['x']] *= -1

@@ -323,8 +323,8 @@ def check_annotation(nusc, ann: dict) -> None:
 
 
 def occluded(bbox: np.ndarray, depth: np.ndarray, dim: np.ndarray) -> np.ndarray:
-  """CenterFusion's occlusion filter (docs/reference.md §1.1): [O] True if box i is strictly inside a box j and
-  depth_i - min(dim_i)/2 > depth_j + max(dim_j)/2. bbox [O,4], depth [O], dim [O,3]."""
+  """CenterFusion's occlusion filter (docs/reference.md §1.1): [O] True if box i is strictly inside
+  a box j and depth_i - min(dim_i)/2 > depth_j + max(dim_j)/2. bbox [O,4], depth [O], dim [O,3]."""
   bi, bj = bbox[:, None], bbox[None, :]
   inside = ((bi[..., 0] > bj[..., 0]) & (bi[..., 1] > bj[..., 1]) & (bi[..., 2] < bj[..., 2])
             & (bi[..., 3] < bj[..., 3]))

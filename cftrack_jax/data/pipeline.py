@@ -29,10 +29,10 @@ What the fixed sizes cut (`LOST`): the reader keeps at most cfg.data.max_pc rada
 nearest) and cfg.data.max_objs ground-truth boxes per frame, and every cache file records how
 many it dropped (convert's format history). Those per-frame counts travel with the data, never
 into jit: `SequenceData.lost` [T] per sequence, and `TrainIterator.counts()` per training batch,
-which the trainer sums into metrics.jsonl and warns about (cftrack_jax/training/cftrack_task.py). The target
-builder (data/targets.py) has no limit of its own: each of the O = max_objs boxes of a frame has
-its own target slot; a box that an augmentation moves off the output map is masked there, by
-design, not for want of room.
+which the trainer sums into metrics.jsonl and warns about (cftrack_jax/training/cftrack_task.py).
+The target builder (data/targets.py) has no limit of its own: each of the O = max_objs boxes of a
+frame has its own target slot; a box that an augmentation moves off the output map is masked there,
+by design, not for want of room.
 """
 
 from __future__ import annotations

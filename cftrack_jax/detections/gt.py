@@ -388,8 +388,8 @@ def gt_scene(records, input_hw, num_frames: int | None = None, id_base: int = 0,
     input_hw: (H, W) of the (blank) input images; num_frames: T >= len(records) (default: len).
     id_base: the camera's id block (camera_tracking.camera_id_base); index_base: added to the frame
       index to key the noise (make it unique per sequence).
-  Returns: camera_tracking.Scene with NumPy leaves [T,...]; padding frames repeat the last frame with
-    valid False.
+  Returns: camera_tracking.Scene with NumPy leaves [T,...]; padding frames repeat the last frame
+    with valid False.
   """
   n = len(records)
   t = n if num_frames is None else num_frames

@@ -1,7 +1,7 @@
 """`cftrack demo` (`make demo`): the whole method end to end on a fresh machine, nothing downloaded.
 
     synthetic nuScenes world (cftrack synth)          -> WORKDIR/data
-    train cftrack_jax/configs/synthetic_small.py, time-bounded    -> WORKDIR/train   (loss curve PNG)
+    train cftrack_jax/configs/synthetic_small.py, time-bounded -> WORKDIR/train   (loss curve PNG)
     track the held-out mini_val scenes                 -> WORKDIR/results (nuScenes JSON)
     evaluate with the devkit (TrackingEval, DetectionEval) and the association ablation
     draw one scene (camera + bird's-eye view)          -> WORKDIR/pictures
@@ -12,7 +12,8 @@ long `cftrack study demo-curve` run on the same synthetic world, and provenance.
 the command, the commit it ran at, steps, minutes, the file's sha256 and the run's curve). The
 file is checked against its sha256 and written into WORKDIR/reference as a run folder, which
 track, eval and the pictures read as they read a training run's. `--train` trains
-cftrack_jax/configs/synthetic_small.py from scratch instead, within its time budget, into WORKDIR/train.
+cftrack_jax/configs/synthetic_small.py from scratch instead, within its time budget, into
+WORKDIR/train.
 
 The world is the synthetic world's default preset (the reference's own preset without
 --train); --world demo writes its demo preset (synth_world.PRESETS['demo']: objects within 40 m
@@ -54,8 +55,8 @@ from cftrack_jax.training import trainer
 SYNTH_SCENES = 10
 SYNTH_SAMPLES = 20
 # Steps of batch 8. The run should end on its step count, after the learning-rate drop at 2/3
-# of it (cftrack_jax/configs/synthetic_small.py), rather than on the time budget, which guards slow or busy
-# machines: a 2-core CPU shared with other work made 731 steps in 9 minutes.
+# of it (cftrack_jax/configs/synthetic_small.py), rather than on the time budget, which guards slow
+# or busy machines: a 2-core CPU shared with other work made 731 steps in 9 minutes.
 TOTAL_STEPS = 900
 # The synthetic world's preset the demo trains on (synth_world.PRESETS; the reference checkpoint
 # brings its own).
@@ -177,9 +178,9 @@ def demo(workdir: str | pathlib.Path, minutes: float = 9.0, dataroot: str | None
          ref_dir: pathlib.Path = REFERENCE_DIR) -> dict:
   """Runs the demo in `workdir`; returns {'metrics', 'ablation', 'paths', 'reference', ...}.
 
-  train: True trains cftrack_jax/configs/synthetic_small.py (WORKDIR/train, `minutes` and `total_steps`
-    bound it); False tracks with the reference checkpoint of ref_dir (WORKDIR/reference);
-    default: train only with `dataroot`.
+  train: True trains cftrack_jax/configs/synthetic_small.py (WORKDIR/train, `minutes` and
+    `total_steps` bound it); False tracks with the reference checkpoint of ref_dir
+    (WORKDIR/reference); default: train only with `dataroot`.
   world: the synthetic world's preset ('default': WORKDIR/data, WORKDIR/cache; 'demo':
     WORKDIR/data_demo, WORKDIR/cache_demo); default: the reference's preset, or WORLD when
     training; unused with `dataroot`.

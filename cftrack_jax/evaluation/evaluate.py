@@ -480,7 +480,8 @@ def evaluate_detection(result_path: str | os.PathLike, nusc: NuScenes, split: st
 
 # ----------------------------------------------------------------------------- metrics.json
 def tracking_section(metrics: TrackingMetrics) -> dict[str, Any]:
-  """metrics.json's "tracking": the overall metrics of docs/design.md §11 and the per-class AMOTA."""
+  """metrics.json's "tracking": the overall metrics of docs/design.md §11 and the
+  per-class AMOTA."""
   section = {k: metrics.compute_metric(k) for k in TRACKING_KEYS}
   for k in ('ids', 'frag'):  # sums of event counts
     if math.isfinite(section[k]):

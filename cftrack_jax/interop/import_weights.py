@@ -1,7 +1,7 @@
 """`cftrack import`: CenterFusion / CenterTrack PyTorch checkpoints as a run folder of this project.
 
-    cftrack import --checkpoint centerfusion_e60.pth --config cftrack_jax/configs/paper_nuscenes.py --out W \
-        [--config.key=value ...]
+    cftrack import --checkpoint centerfusion_e60.pth \
+        --config cftrack_jax/configs/paper_nuscenes.py --out W [--config.key=value ...]
     cftrack track --checkpoint W ...            # the imported weights as they are
     cftrack train --config.init_from=W ...      # fine-tuning from them
 

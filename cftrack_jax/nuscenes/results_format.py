@@ -11,8 +11,8 @@ with, per box, `sample_token`, `translation` [3] (global frame, m), `size` [3] (
              `attribute_name` (a nuScenes attribute or '').
 
 Its readers check a box in one of two ways (`box_problems`):
-* a submission, before the devkit scores it (cftrack_jax/nuscenes/validate.py): every field, a finite velocity,
-  `sample_token` equal to the sample the box is listed under;
+* a submission, before the devkit scores it (cftrack_jax/nuscenes/validate.py): every field, a
+  finite velocity, `sample_token` equal to the sample the box is listed under;
 * a file a tool reads (a detector's boxes for `cftrack track --detections`, tracks for
   `cftrack viz`): the fields that tool reads must be there and valid; `velocity`, when given,
   may be NaN (unknown).

@@ -4,8 +4,8 @@ The devkit's evaluators guard their input with bare `assert`s ("Samples in split
 samples in predicted tracks.") that name neither the sample nor the box, and they let some bad
 values through silently (a NaN velocity turns mAVE and NDS into NaN; a score of 7 shifts every
 recall threshold). `validate_results` checks everything the devkit relies on, plus what the
-submission format promises (cftrack_jax/nuscenes/results_format.py: the format and the box checks), and
-raises one `ResultsError` that lists what is wrong: the missing or foreign sample tokens of the
+submission format promises (cftrack_jax/nuscenes/results_format.py: the format and the box checks),
+and raises one `ResultsError` that lists what is wrong: the missing or foreign sample tokens of the
 split (count and the first few), and for each bad box the file, sample token, index, field and
 value.
 """

@@ -135,8 +135,9 @@ def association_loss(params, outputs, targets: types.Targets, batch: types.Batch
                      input_hw, down_ratio: int) -> jax.Array:
   """[] mean cross-entropy over the batch's objects.
 
-  params: [4] the association parameters (`init_params`, `weights`); outputs: {name: [B,Ho,Wo,C]} raw heads (tracking, a depth
-  head and velocity are read); targets: Targets [B,...] of `batch`; input_hw: (Hi, Wi).
+  params: [4] the association parameters (`init_params`, `weights`); outputs: {name: [B,Ho,Wo,C]}
+  raw heads (tracking, a depth head and velocity are read); targets: Targets [B,...] of `batch`;
+  input_hw: (Hi, Wi).
   The tracks' depths are moved by their velocity over batch.pre_dt (0 when it is None).
   """
   one = lambda *a: _one(*a, input_hw, down_ratio)

@@ -1,7 +1,7 @@
 """The tracker: TrackState lifecycle and the per-scene `lax.scan` of detect -> associate -> update.
 
-CenterTrack's tracker (docs/reference.md §7) with fixed shapes. A (scene, camera) sequence owns M track
-slots (`types.TrackState`). Each frame:
+CenterTrack's tracker (docs/reference.md §7) with fixed shapes. A (scene, camera) sequence owns M
+track slots (`types.TrackState`). Each frame:
 
 1. `render_pre_hm` draws the previous-detection heatmap from the active tracks (peak 1, radius
    from the input-space box, docs/reference.md §7.1);

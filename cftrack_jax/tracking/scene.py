@@ -242,7 +242,8 @@ def update(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to_glo
   new = after(tracks, slots, wd, frames, to_global,
               location=pick(wd.location, predicted, cfg.smooth_location),
               velocity=pick(wd.velocity, tracks.velocity, cfg.smooth_velocity))
-  out = world_output(new, valid_sample, cfg, camera_tracking.Lost.of(slots, dets_lost, valid_sample))
+  out = world_output(new, valid_sample, cfg,
+                     camera_tracking.Lost.of(slots, dets_lost, valid_sample))
   return jax.tree.map(lambda a, b: jnp.where(valid_sample, a, b), new, tracks), out
 
 
@@ -260,8 +261,8 @@ def associated(tracks: WorldTracks, wd: WorldDetections, frames: types.Frame, to
   return wd, order, predicted, costs, beyond
 
 
-def after(tracks: WorldTracks, slots: camera_tracking.Slots, wd: WorldDetections, frames: types.Frame,
-          to_global, location, velocity) -> WorldTracks:
+def after(tracks: WorldTracks, slots: camera_tracking.Slots, wd: WorldDetections,
+          frames: types.Frame, to_global, location, velocity) -> WorldTracks:
   """The tracks after a sample's lifecycle `slots` (camera_tracking.lifecycle over the merged `wd`):
   each taking slot copies its detection's class, score, attribute, size and heading; location
   and velocity [M,3] are given (the hard step's picks, the soft tracker's expectations)."""
@@ -302,8 +303,9 @@ def world_output(new: WorldTracks, sample_valid, cfg: camera_tracking.TrackConfi
                      lost=camera_tracking.Lost.zeros() if lost is None else lost)
 
 
-def step(detect_fn: camera_tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame, extra,
-         cfg: camera_tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
+def step(detect_fn: camera_tracking.DetectFn, params, tracks: WorldTracks, frames: types.Frame,
+         extra, cfg: camera_tracking.TrackConfig, merge_rule: str,
+         return_detections: bool = False):
   """pre_hm per camera -> detect_fn on all C cameras -> lift -> update, for one sample.
 
   frames, extra: leaves [C,...]. Returns (tracks, WorldOutput), or (tracks, (WorldOutput,
@@ -344,7 +346,8 @@ def track_scene(detect_fn: camera_tracking.DetectFn, params, scene: camera_track
 
 
 def track_scenes(detect_fn: camera_tracking.DetectFn, params, scenes: camera_tracking.Scene,
-                 cfg: camera_tracking.TrackConfig, merge_rule: str, return_detections: bool = False):
+                 cfg: camera_tracking.TrackConfig, merge_rule: str,
+                 return_detections: bool = False):
   """track_scene vmapped over scenes: Scene leaves [S,C,T,...] -> WorldOutput [S,T,M]
   (tracker.track_scenes, the one entry point of both modes, runs it jitted)."""
   one = lambda s: track_scene(detect_fn, params, s, cfg, merge_rule, return_detections)

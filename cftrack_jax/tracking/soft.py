@@ -208,7 +208,8 @@ def _blend(plan: _Plan, slots: camera_tracking.Slots, det_value, old_value, stra
   shape = (m,) + (1,) * (old_value.ndim - 1)
   avg = ((1.0 - gain) * (plan.p.T @ det_value.reshape(k, -1)).reshape(old_value.shape)
          + (1.0 - (1.0 - gain) * plan.mass).reshape(shape) * old_value)
-  soft = camera_tracking.take_where(opened, det_value[src], camera_tracking.take_where(stays, avg, old_value))
+  soft = camera_tracking.take_where(opened, det_value[src],
+                                    camera_tracking.take_where(stays, avg, old_value))
   if not straight_through:
     return soft
   taken = scene_tracking.smoothed(det_value[src], old_value, slots.matched, gain)

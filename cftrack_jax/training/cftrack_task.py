@@ -15,7 +15,8 @@ frame's activations (B images) instead of all B*T frames', for one more forward 
 
 What the data's fixed sizes cut is counted on the host, per batch (`lost_notes`, Task.counts):
 'lost_radar_points' beyond cfg.data.max_pc and 'lost_boxes' beyond cfg.data.max_objs, logged in
-metrics.jsonl per log interval and warned about when not 0 (cftrack_jax/training/trainer.py, 'Counts').
+metrics.jsonl per log interval and warned about when not 0 (cftrack_jax/training/trainer.py,
+'Counts').
 """
 
 from __future__ import annotations

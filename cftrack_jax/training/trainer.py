@@ -14,9 +14,10 @@ The Task interface
   loss_fn(params, batch_stats, batch, rng, train=True)
       -> (total_loss [], (terms: dict[str, []], new_batch_stats))
       Pure and jit-able; `terms` are the loss terms (weighted or not, the task's choice: they
-      are logged, and named when one is not finite); new_batch_stats is the BatchNorm state after this batch (return the input when
-      train=False or there is no BatchNorm). Under data parallelism `batch` is the GLOBAL batch
-      and jit computes statistics over all of it, exactly as on one device.
+      are logged, and named when one is not finite); new_batch_stats is the BatchNorm state after
+      this batch (return the input when train=False or there is no BatchNorm). Under data
+      parallelism `batch` is the GLOBAL batch and jit computes statistics over all of it, exactly as
+      on one device.
   eval_fn(params, batch_stats, batch) -> dict[str, []]
       Validation scalars of one batch (averaged over the batches); must contain
       config.train.best_metric (default 'loss'). None = no validation.
@@ -42,9 +43,9 @@ The step and the loop
 ---------------------
 `make_train_step` builds the ONE jitted step: forward, all losses, gradients, the optax update,
 with the state's buffers donated, the state replicated and the batch split over the 1-D 'data'
-mesh (cftrack_jax/training/sharding.py). Its metrics (terms, 'loss', 'grad_norm', 'lr', 'finite') stay on the
-device; the host pulls them once per `train.log_every` steps (and before any checkpoint or
-validation), so the loop never waits on the device otherwise.
+mesh (cftrack_jax/training/sharding.py). Its metrics (terms, 'loss', 'grad_norm', 'lr', 'finite')
+stay on the device; the host pulls them once per `train.log_every` steps (and before any checkpoint
+or validation), so the loop never waits on the device otherwise.
 
 Counts: whatever the data had to leave out (objects beyond a fixed size, Task.counts) is
 summed over all hosts and logged per log interval in metrics.jsonl under its name (the sum over
@@ -58,9 +59,9 @@ sync the loop finds which step it was: nan_policy='stop' raises NonFiniteError n
 its sample tokens and the non-finite terms (no checkpoint is written past it); 'skip' reports it
 and continues (TrainState.skipped counts them, logged as 'skipped').
 
-Checkpoints (cftrack_jax/training/checkpoint.py): every train.checkpoint_every steps and at the end, the last
-train.keep kept, plus the best by validation train.best_metric; each holds the state and the
-data iterator's state, so rerunning the same command resumes exactly after the last save.
+Checkpoints (cftrack_jax/training/checkpoint.py): every train.checkpoint_every steps and at the end,
+the last train.keep kept, plus the best by validation train.best_metric; each holds the state and
+the data iterator's state, so rerunning the same command resumes exactly after the last save.
 `config.init_from=W0` instead warm-starts from W0's latest parameters (matching paths and
 shapes) and writes W/init_from.json listing what was loaded, new and skipped.
 

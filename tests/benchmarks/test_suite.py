@@ -48,7 +48,8 @@ def test_data_quick_json_has_machine_and_figures(data_quick):
               'convert_workers_2_samples_per_s', 'convert_workers_2_speedup'):
     assert fig[key] > 0, key
   assert fig['convert_workers_1_speedup'] == 1.0 and fig['convert_workers_sequences'] == 4
-  assert fig['small_convert_ms_per_sample'] == pytest.approx(1e3 / fig['small_convert_samples_per_s'])
+  assert fig['small_convert_ms_per_sample'] == pytest.approx(
+      1e3 / fig['small_convert_samples_per_s'])
 
 
 def test_json_is_flat_and_names_ratios_speedup(data_quick):

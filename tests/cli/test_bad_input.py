@@ -268,8 +268,8 @@ def test_track_refuses_a_nan_translation(real_root, tmp_path, track_cache, capsy
 
 # ----------------------------------------------------------------------------- cftrack train
 def _train_argv(workdir, *overrides) -> list[str]:
-  return ['train', '--config', str(ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'), '--workdir',
-          str(workdir), *overrides]
+  return ['train', '--config', str(ROOT / 'cftrack_jax' / 'configs' / 'synthetic_small.py'),
+          '--workdir', str(workdir), *overrides]
 
 
 @pytest.mark.parametrize('override,message', [

@@ -40,7 +40,8 @@ def records(cache):
 
 # ----------------------------------------------------------------------------- pillar map
 def _pc_dep_loop(radar, mask, calib, trans_output, out_size, dims=(1.5, 0.2, 0.2)):
-  """docs/reference.md §2.3 written out point by point (CenterFusion's create_pc_pillars + _process_pc loop)."""
+  """docs/reference.md §2.3 written out point by point (CenterFusion's
+  create_pc_pillars + _process_pc loop)."""
   wo, ho = out_size
   pc = []
   for p in radar[mask]:

@@ -1,4 +1,5 @@
-"""Targets and pre_hm against NumPy loop implementations written from docs/reference.md (§1.5, §1.6)."""
+"""Targets and pre_hm against NumPy loop implementations written from
+docs/reference.md (§1.5, §1.6)."""
 
 from __future__ import annotations
 

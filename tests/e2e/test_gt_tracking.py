@@ -3,10 +3,10 @@
 Zero-noise ground truth -> gt_detections -> track_scenes -> export -> the devkit's TrackingEval
 and DetectionEval must give a perfect score: AMOTA 1, no id switch, AP 1 for every class present.
 
-* `cftrack track --detections gt` (cftrack_jax/evaluation/track.py, the command's own code path) on the synthetic
-  world and on the real fixture. The devkit's ground truth is restricted, here in the test, to
-  the annotations that the tracked camera sees by the devkit's own criterion (a box corner in
-  the image, BoxVisibility.ANY, as get_sample_data and our reader use it): both datasets hold
+* `cftrack track --detections gt` (cftrack_jax/evaluation/track.py, the command's own code path) on
+  the synthetic world and on the real fixture. The devkit's ground truth is restricted, here in the
+  test, to the annotations that the tracked camera sees by the devkit's own criterion (a box corner
+  in the image, BoxVisibility.ANY, as get_sample_data and our reader use it): both datasets hold
   CAM_FRONT only, while the real annotations cover 360 degrees and the synthetic world gives
   points to objects whose side alone is in view (a bus alongside, no corner in the image). The
   restriction is made before the devkit builds (and interpolates) its tracks. Everything the

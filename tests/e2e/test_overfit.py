@@ -10,8 +10,8 @@ them with the devkit's own annotation boxes:
   minimiser of `losses.total_loss` is reached in a few hundred cheap steps. Whatever the network,
   that minimiser must decode to the annotations (with `amodal_origin='peak'`, the decoding that
   matches the amodal-offset target).
-* slow: the small CFTrackNet (cftrack_jax/configs/synthetic_small.py) trained on one synthetic image, decoded
-  through the inference path (prediction-driven fusion, BatchNorm in inference mode).
+* slow: the small CFTrackNet (cftrack_jax/configs/synthetic_small.py) trained on one synthetic
+  image, decoded through the inference path (prediction-driven fusion, BatchNorm in inference mode).
 """
 
 from __future__ import annotations

@@ -54,7 +54,8 @@ DCN_TABLE = {
     'params/secondary/velocity/conv2/bias': 'velocity.4.bias',
     'params/secondary/nuscenes_att/conv3/kernel': 'nuscenes_att.6.weight',
 }
-CONV_TABLE = {   # the 'conv' node (cftrack_jax/configs/synthetic_small.py): torch's Conv = Sequential(conv, BN)
+# The 'conv' node (cftrack_jax/configs/synthetic_small.py): torch's Conv = Sequential(conv, BN).
+CONV_TABLE = {
     'params/backbone/ida_up/proj_1/conv/conv/kernel': 'ida_up.proj_1.conv.0.weight',
     'batch_stats/backbone/dla_up/ida_2/node_3/conv/bn/mean':
         'dla_up.ida_2.node_3.conv.1.running_mean',
@@ -218,7 +219,8 @@ def test_cli_import_end_to_end(tmp_path, trees, capsys):
   checkpoints.save_legacy(pth, {'epoch': 60, 'state_dict': checkpoints.torch_state_dict(
       {f'module.{k}': v for k, v in sd.items()})})
   out = tmp_path / 'runs' / 'imported'
-  argv = ['import', '--checkpoint', str(pth), '--config', str(ROOT / 'cftrack_jax/configs/synthetic_small.py'),
+  argv = ['import', '--checkpoint', str(pth), '--config',
+          str(ROOT / 'cftrack_jax/configs/synthetic_small.py'),
           '--out', str(out), '--config.seed=0']
   assert cli.main(argv) == 0
   printed = capsys.readouterr().out

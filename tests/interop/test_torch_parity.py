@@ -58,8 +58,8 @@ TINY = dict(channels=(4, 8, 16, 32, 64, 128), head_conv=16)   # the DLA-34 layou
 
 # ------------------------------------------------------------------------------ helpers
 def make_config(node: str, track: bool, input_wh=PARITY_WH, image_wh=None, tiny=False):
-  """cftrack_jax/configs/paper_nuscenes.py at a small input; image_wh defaults to the input (the full-res
-  image of network.dummy_inputs' calib)."""
+  """cftrack_jax/configs/paper_nuscenes.py at a small input; image_wh defaults to the input (the
+  full-res image of network.dummy_inputs' calib)."""
   cfg = paper_nuscenes.get_config()
   d, m = cfg.data, cfg.model
   d.input_w, d.input_h = input_wh

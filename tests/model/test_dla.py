@@ -1,4 +1,5 @@
-"""The paper model's layers against the layer list of docs/reference.md §4.1-4.3, via jax.eval_shape.
+"""The paper model's layers against the layer list of docs/reference.md §4.1-4.3, via
+jax.eval_shape.
 
 Every conv-like layer (conv, DCN, DCN offset branch, transposed 'up' conv) is recorded in call
 order with its kernel size, stride, input and output channels, by intercepting the modules'
@@ -49,7 +50,8 @@ def record_layers(config):
 
 
 def expected_paper_layers(num_classes=10, head_conv=256, sec_conv=256):
-  """docs/reference.md §4's DLA-34 + DLAUp/IDAUp (DCN) + CenterFusion/CenterTrack heads, in call order.
+  """docs/reference.md §4's DLA-34 + DLAUp/IDAUp (DCN) + CenterFusion/CenterTrack heads, in call
+  order.
 
   Rows: (kind, kernel, stride, cin, cout); 'conv' = bias-free conv + BN, 'dcn' = DCNv2 (bias)
   followed by its 27-channel offset/mask conv ('conv+bias'), 'up' = depthwise transposed conv.

@@ -1,9 +1,10 @@
-"""Frustum fusion against a per-object NumPy loop of the reference procedure (docs/reference.md §3.1-3.4).
+"""Frustum fusion against a per-object NumPy loop of the reference procedure
+(docs/reference.md §3.1-3.4).
 
-The reference functions (benchmarks/reference.py) are written from docs/reference.md, object by object with
-NumPy slicing on CHW maps (negative slice starts included), and serve as the independent oracle
-for both `parity=True` (CenterFusion exactly) and `parity=False` (the paper's procedure). They are
-also the baseline of benchmarks/model.py.
+The reference functions (benchmarks/reference.py) are written from docs/reference.md, object by
+object with NumPy slicing on CHW maps (negative slice starts included), and serve as the independent
+oracle for both `parity=True` (CenterFusion exactly) and `parity=False` (the paper's procedure).
+They are also the baseline of benchmarks/model.py.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The small CFTrackNet (cftrack_jax/configs/synthetic_small.py) runs under jit, with and without GT fusion."""
+"""The small CFTrackNet (cftrack_jax/configs/synthetic_small.py) runs under jit, with and without
+GT fusion."""
 
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ world.
 The ground truth it feeds (`cftrack track --detections gt`'s path) must be what the devkit
 evaluates in the camera's view, by the devkit's own functions; a tiny study must run end to end
 and give a finite AMOTA for every reported variant; its tables must be the association variants
-of cftrack_jax/evaluation/ablation.py at the study config's weights; the selection rule, the run cache
-and the command line are checked by hand. That its scores are the devkit's own is
+of cftrack_jax/evaluation/ablation.py at the study config's weights; the selection rule, the run
+cache and the command line are checked by hand. That its scores are the devkit's own is
 tests/evaluation/test_evaluate.py's (`evaluate_tracking` with a precomputed, restricted ground
 truth).
 """

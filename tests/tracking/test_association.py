@@ -1,8 +1,10 @@
-"""Association against CenterTrack's Tracker.step gating + greedy_assignment (docs/reference.md §7.2).
+"""Association against CenterTrack's Tracker.step gating + greedy_assignment
+(docs/reference.md §7.2).
 
-The NumPy reference (benchmarks/reference.py) is written from the reference text, not from CenterTrack's code:
-squared distance between (ct + tracking) and the track ct, gated by both box areas and the class,
-then rows in order take their argmin while it is < 1e16, and the column is set to 1e18.
+The NumPy reference (benchmarks/reference.py) is written from the reference text, not from
+CenterTrack's code: squared distance between (ct + tracking) and the track ct, gated by both box
+areas and the class, then rows in order take their argmin while it is < 1e16, and the column is
+set to 1e18.
 Inputs are quantised to multiples of 0.5 px so float32 and float64 give the same distances and
 ties (which both np.argmin and jnp.argmin break towards the first index) are exercised.
 """
@@ -49,7 +51,8 @@ def pad_case(case, k=K, m=M, rng=None):
     out[:len(x)] = x
     return out
   dets = types.Detections(
-      score=pad(np.linspace(1, 0.5, n).astype(np.float32), k), cls=pad(det_cls.astype(np.int32), k, -1),
+      score=pad(np.linspace(1, 0.5, n).astype(np.float32), k),
+      cls=pad(det_cls.astype(np.int32), k, -1),
       center=pad(ct.astype(np.float32), k), bbox=pad(det_bbox.astype(np.float32), k),
       tracking=pad(tracking.astype(np.float32), k), depth=np.zeros(k, np.float32),
       dim=np.zeros((k, 3), np.float32), rot_y=np.zeros(k, np.float32),
@@ -197,8 +200,8 @@ def test_soft_match_gradients_and_low_temperature():
   tr_ct = ct + rng.normal(0, 2, ct.shape)
   wh = np.full((n, 2), 150.0)   # neighbours 100 px apart pass the area gate
   box = lambda c: np.concatenate([c - wh / 2, c + wh / 2], 1)
-  d, t, _ = pad_case((ct, np.zeros((n, 2)), box(ct), np.zeros(n, int), tr_ct[::-1], box(tr_ct[::-1]),
-                      np.zeros(n, int)), k=8, m=8)
+  d, t, _ = pad_case((ct, np.zeros((n, 2)), box(ct), np.zeros(n, int), tr_ct[::-1],
+                      box(tr_ct[::-1]), np.zeros(n, int)), k=8, m=8)
   d = d.replace(depth=rng.uniform(5, 40, 8).astype(np.float32),
                 velocity=rng.normal(0, 1, (8, 3)).astype(np.float32))
   t = t.replace(depth=rng.uniform(5, 40, 8).astype(np.float32),

@@ -1,5 +1,5 @@
-"""The training-time association loss (cftrack_jax/tracking/association_loss.py) on a real batch of the
-synthetic world: oracle heads make the true matches near certain, wrong displacements do not,
+"""The training-time association loss (cftrack_jax/tracking/association_loss.py) on a real batch of
+the synthetic world: oracle heads make the true matches near certain, wrong displacements do not,
 gradients reach the weights and the heads, and `cftrack track` picks the learned weights up."""
 
 from __future__ import annotations
@@ -213,8 +213,8 @@ def test_per_frame_network_is_each_frames_own_pass():
 
 def _per_frame_sharded_equals_unsharded():
   """Run by the next test in a process with 2 host devices: per_frame's value and gradient on
-  inputs sharded over a 1-D 'data' mesh (cftrack_jax/training/sharding.py's layout: the B*T leading axis) equal
-  the unsharded ones, and the outputs stay sharded over the batch."""
+  inputs sharded over a 1-D 'data' mesh (cftrack_jax/training/sharding.py's layout: the B*T leading
+  axis) equal the unsharded ones, and the outputs stay sharded over the batch."""
   from jax.sharding import Mesh  # pylint: disable=g-import-not-at-top
   from jax.sharding import NamedSharding
   from jax.sharding import PartitionSpec

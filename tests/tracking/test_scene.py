@@ -249,9 +249,9 @@ def test_synthetic_six_cameras_ground_truth_in_scene_mode(tmp_path_factory, cach
 def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_factory, cache6,
                                                       capsys):
   """The dense world (over 128 evaluated objects in its scene, over 100 in each sample) tracked
-  noise-free in scene mode with cftrack_jax/configs/paper_nuscenes.py's pool: nothing lost, AMOTA >= 0.99.
-  The paper config's old pool of 128 slots for all six cameras loses births there, which
-  run.json counts and one warning line reports."""
+  noise-free in scene mode with cftrack_jax/configs/paper_nuscenes.py's pool: nothing lost,
+  AMOTA >= 0.99. The paper config's old pool of 128 slots for all six cameras loses births there,
+  which run.json counts and one warning line reports."""
   paper = tracker_defaults.track_config()
   out = tmp_path_factory.mktemp('dense_paper')
   m = _gt_scene_mode(dense_root, out, cache6, num_slots=paper.num_slots,

@@ -222,8 +222,8 @@ def test_bad_batch_is_a_clear_error(tmp_path):
 
 def test_config_overrides_parse_by_type():
   cfg = _config('total_steps=7', 'learning_rate=3', 'train.nan_policy=skip',
-                'model.pre_hm=false', 'train.lr_steps=40,55.5', 'data.cameras=(CAM_BACK, CAM_FRONT)',
-                'init_from=runs/x')
+                'model.pre_hm=false', 'train.lr_steps=40,55.5',
+                'data.cameras=(CAM_BACK, CAM_FRONT)', 'init_from=runs/x')
   assert cfg.total_steps == 7 and isinstance(cfg.learning_rate, float) and cfg.learning_rate == 3
   assert cfg.train.nan_policy == 'skip' and cfg.model.pre_hm is False
   assert cfg.train.lr_steps == (40, 55.5) and cfg.data.cameras == ('CAM_BACK', 'CAM_FRONT')
