@@ -6,7 +6,8 @@ a module's tests may be split by topic as test_<module>_<topic>.py); those of be
 studies/ in tests/benchmarks/ and tests/studies/. Files that test several packages at once are in
 tests/cli/ (the command line: one clear line for every bad input, Ctrl-C) and tests/e2e/ (whole
 chains: ground truth through the tracker and the devkit, training to the loss's floor), each with
-a docstring saying what it covers. tests/test_layers.py checks the package's import layers.
+a docstring saying what it covers. tests/test_layers.py checks the package's import layers,
+tests/test_style.py the lines' length.
 Code the tests share (cases, builders, the toy training task) is in tests/helpers/, never in a
 test module: test modules do not import each other.
 
