@@ -8,7 +8,7 @@ export UV_PYTHON_DOWNLOADS := never
 unexport PYTHONDONTWRITEBYTECODE
 export UV_PYTHON := $(shell command -v python3)
 
-.PHONY: demo test test-all env clean parity device-wheels
+.PHONY: demo test test-all device-check env clean parity device-wheels
 
 $(UV):
 	python3 -m pip install --quiet --disable-pip-version-check --target $(TOOLS) uv==$(UV_VERSION)
@@ -28,6 +28,11 @@ test: env
 
 test-all: env
 	.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m "not torch" tests
+
+# `cftrack bench device --quick` at CPU sizes (slow: left out of `make test`): run it before the
+# device tool's one prepared command (BENCHMARKS.md, "device").
+device-check: env
+	.venv/bin/python -m pytest -q tests/benchmarks/test_device.py
 
 clean:
 	rm -rf .venv .tools runs

@@ -2,17 +2,22 @@
 
 The command must work before it meets a GPU, where it has a few minutes: each section runs here
 (the small config instead of the paper's), and its figures land in the JSON as the section ends.
+Marked slow (about 7 CPU minutes, the suite's longest test): `make test-all` runs it, and `make
+device-check` runs it alone, before the device tool is used (BENCHMARKS.md, "device").
 """
 
 from __future__ import annotations
 
 import json
 
+import pytest
+
 from cftrack_jax import cli
 
 
+@pytest.mark.slow
 def test_every_section_runs_at_cpu_sizes(tmp_path):
-  """One test (one run of the command, ~4 CPU minutes): a module fixture would run once per
+  """One test (one run of the command): a module fixture would run once per
   xdist worker."""
   path = tmp_path / 'device.json'
   assert cli.main(['bench', 'device', '--quick', '--json', str(path)]) == 0
