@@ -17,8 +17,7 @@ from cftrack_jax import cli
 
 @pytest.mark.slow
 def test_every_section_runs_at_cpu_sizes(tmp_path):
-  """One test (one run of the command): a module fixture would run once per
-  xdist worker."""
+  """One test (one run of the command): a module fixture would run once per xdist worker."""
   path = tmp_path / 'device.json'
   assert cli.main(['bench', 'device', '--quick', '--json', str(path)]) == 0
   fig = json.loads(path.read_text())
