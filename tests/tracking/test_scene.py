@@ -197,9 +197,10 @@ def cache6(tmp_path_factory):
   return functools.cache(lambda root: str(tmp_path_factory.mktemp('cache6')))
 
 
-def _gt_scene_mode(root, out, cache6, matcher: str = 'greedy', **track):
+def _gt_scene_mode(root, out, cache6, matcher: str = 'greedy', score: bool = True, **track):
   """`cftrack track --detections gt` in scene mode over six cameras, scored by `cftrack eval`
-  against the devkit's whole (unrestricted) ground truth; track: cfg.track overrides."""
+  against the devkit's whole (unrestricted) ground truth (score=False: tracked only, returns
+  None); track: cfg.track overrides."""
   cfg = synthetic_small.get_config()
   cfg.dataroot, cfg.version = str(root), 'v1.0-mini'
   cfg.cache_dir = cache6(str(root))
@@ -213,7 +214,9 @@ def _gt_scene_mode(root, out, cache6, matcher: str = 'greedy', **track):
   cfg.track.matcher = matcher
   cfg.track.update(track)
   track_lib.track(cfg, out, detections='gt', split='mini_val')
-  return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
+  if score:
+    return evaluate.evaluate(out, root, 'v1.0-mini', 'mini_val', render=False)['tracking']
+  return None
 
 
 def test_real_six_cameras_ground_truth_in_scene_mode(real6_root, tmp_path_factory, cache6):
@@ -259,11 +262,15 @@ def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_fact
   lost = json.loads((out / 'run.json').read_text())['lost']
   assert not any(lost.values()), lost
   assert m['amota'] >= 0.99, m
+  boxes = lambda out: sum(map(len, json.loads(
+      (out / 'tracking_results.json').read_text())['results'].values()))
   capsys.readouterr()
-  out = tmp_path_factory.mktemp('dense_128')
-  m = _gt_scene_mode(dense_root, out, cache6, num_slots=128, max_age=paper.max_age)
-  lost = json.loads((out / 'run.json').read_text())['lost']
-  assert lost['births'] > 0 and m['amota'] < 0.99
+  small = tmp_path_factory.mktemp('dense_128')
+  # Not scored (the devkit would take half the test): the objects without a slot are missing
+  # from the export.
+  _gt_scene_mode(dense_root, small, cache6, score=False, num_slots=128, max_age=paper.max_age)
+  lost = json.loads((small / 'run.json').read_text())['lost']
+  assert lost['births'] > 0 and boxes(small) < boxes(out)
   warning = [line for line in capsys.readouterr().err.splitlines() if 'track slot' in line]
   assert len(warning) == 1 and f"{lost['births']} detections" in warning[0]
   assert 'raise --config.track.num_slots (now 128)' in warning[0]
