@@ -195,7 +195,7 @@ def test_the_ablation_replays_the_recorded_detections(noisy_run, synth_root, syn
   assert boxes(pixel) == boxes(run)
   # The run's beta is 0 (the tracker's default): pixel + depth is pixel by construction, and
   # the table says so under it.
-  track = json.loads((out / 'run.json').read_text())['config']['track']
+  track = ablation.run_track(out)
   assert track['beta'] == 0.0 and track['delta'] > 0
   assert ablation.same_as_pixel(track) == {'pixel_depth': 'beta is 0'}
   assert ablation.same_as_pixel(dict(beta=0.0, delta=0.0)).keys() == {

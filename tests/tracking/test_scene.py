@@ -262,8 +262,8 @@ def test_the_paper_pool_holds_a_dense_360_degree_scene(dense_root, tmp_path_fact
   lost = json.loads((out / 'run.json').read_text())['lost']
   assert not any(lost.values()), lost
   assert m['amota'] >= 0.99, m
-  boxes = lambda out: sum(map(len, json.loads(
-      (out / 'tracking_results.json').read_text())['results'].values()))
+  boxes = lambda results: sum(map(len, json.loads(
+      (results / 'tracking_results.json').read_text())['results'].values()))
   capsys.readouterr()
   small = tmp_path_factory.mktemp('dense_128')
   # Not scored (the devkit would take half the test): the objects without a slot are missing
